@@ -24,9 +24,35 @@ pub struct PlanArgs {
     /// Print the summary as JSON (to stdout, or to FILE with --json=FILE).
     #[arg(long, value_name = "FILE", num_args = 0..=1, default_missing_value = "-")]
     json: Option<PathBuf>,
+    /// Motion law: `profile` (the profile's `planner.motion_law`), `scurve` (jerk-limited),
+    /// `firmware` (the profile's firmware: Klipper or Marlin constant acceleration, its
+    /// look-ahead and junction rules), `firmware-batch` (Klipper with its host fed as in
+    /// batch mode, `klippy.py -i FILE`: look-ahead stalls included).
+    #[arg(long, value_name = "LAW", default_value = "profile")]
+    motion_law: LawArg,
     /// No warnings on stderr.
     #[arg(long, short)]
     quiet: bool,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum LawArg {
+    Profile,
+    Scurve,
+    Firmware,
+    FirmwareBatch,
+}
+
+impl LawArg {
+    fn law(self, p: &crate::profile::Profile) -> plan::Law {
+        use plan::firmware::HostTiming;
+        match self {
+            LawArg::Profile => plan::Law::of_profile(p),
+            LawArg::Scurve => plan::Law::SCurve,
+            LawArg::Firmware => plan::Law::firmware(p, HostTiming::Ideal),
+            LawArg::FirmwareBatch => plan::Law::firmware(p, HostTiming::Batch),
+        }
+    }
 }
 
 #[derive(Serialize)]
@@ -44,13 +70,14 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         );
     }
     let profile = super::load_profile(args.profile.as_deref())?;
+    let law = args.motion_law.law(&profile);
     let file = open_input(&args.input)?;
     let input = BufReader::with_capacity(1 << 16, file);
     let summary = match &args.csv {
         Some(path) if path == Path::new("-") => {
             let stdout = std::io::stdout().lock();
             let mut csv = TrajectoryCsv::new(std::io::BufWriter::with_capacity(1 << 16, stdout))?;
-            let summary = plan::plan_reader(input, &profile, plan::Lend(&mut csv))
+            let summary = plan::plan_reader_with(input, &profile, law, plan::Lend(&mut csv))
                 .map_err(|e| plan_error(&args.input, e))?;
             csv.finish()?;
             summary
@@ -59,14 +86,14 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
             ensure_not_input(path, &args.input)?;
             let mut csv = TrajectoryCsv::new(AtomicFile::create(path)?)
                 .with_context(|| format!("writing {}", path.display()))?;
-            let summary = plan::plan_reader(input, &profile, plan::Lend(&mut csv))
+            let summary = plan::plan_reader_with(input, &profile, law, plan::Lend(&mut csv))
                 .map_err(|e| plan_error(&args.input, e))?;
             csv.finish()
                 .with_context(|| format!("writing {}", path.display()))?
                 .commit()?;
             summary
         }
-        None => plan::plan_reader(input, &profile, |_: &Sample| Ok(()))
+        None => plan::plan_reader_with(input, &profile, law, |_: &Sample| Ok(()))
             .map_err(|e| plan_error(&args.input, e))?,
     };
     if !args.quiet {

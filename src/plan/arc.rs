@@ -26,6 +26,19 @@ pub enum Centre {
     Radius(f64),
 }
 
+/// How an arc is cut into chords.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Segmentation {
+    /// As few equal chords as keep within this distance of the arc (mm).
+    Tolerance(f64),
+    /// As the firmware does: ⌊arc length / this⌋ equal chords, at least one (mm;
+    /// Klipper's `[gcode_arcs] resolution`, Marlin's `MM_PER_ARC_SEGMENT`). With I/J, the
+    /// angle is computed exactly as Klipper's `gcode_arcs.py` does (same operations, so the
+    /// same rounding: an I/J arc whose end is its start is a full circle only when the
+    /// computed angle is exactly zero); `P` turns are ignored, as Klipper ignores them.
+    Length(f64),
+}
+
 /// Chord end points (excluding the start, the last one exactly `end`) and, for each, the
 /// fraction of the arc's angle covered so far.
 pub fn chords(
@@ -34,10 +47,14 @@ pub fn chords(
     centre: Centre,
     clockwise: bool,
     extra_turns: u32,
-    tolerance_mm: f64,
+    segmentation: Segmentation,
     out: &mut Vec<([f64; 2], f64)>,
 ) -> Result<(), String> {
     out.clear();
+    if let (Segmentation::Length(mm), Centre::Offset(ij)) = (segmentation, centre) {
+        klipper_chords(start, end, ij, clockwise, mm, out);
+        return Ok(());
+    }
     let c = match centre {
         Centre::Offset([i, j]) => [start[0] + i, start[1] + j],
         Centre::Radius(r) => radius_centre(start, end, r, clockwise)?,
@@ -75,12 +92,17 @@ pub fn chords(
     }
     sweep += if clockwise { -TAU } else { TAU } * extra_turns as f64;
     let r_max = r0.max(r1);
-    let step = if tolerance_mm >= r_max {
-        PI / 2.0
-    } else {
-        2.0 * (1.0 - tolerance_mm / r_max).acos()
+    let n = match segmentation {
+        Segmentation::Tolerance(tolerance_mm) => {
+            let step = if tolerance_mm >= r_max {
+                PI / 2.0
+            } else {
+                2.0 * (1.0 - tolerance_mm / r_max).acos()
+            };
+            ((sweep.abs() / step).ceil() as usize).clamp(1, MAX_CHORDS)
+        }
+        Segmentation::Length(mm) => ((r0 * sweep.abs() / mm).floor() as usize).clamp(1, MAX_CHORDS),
     };
-    let n = ((sweep.abs() / step).ceil() as usize).clamp(1, MAX_CHORDS);
     for k in 1..=n {
         if k == n {
             out.push((end, 1.0));
@@ -92,6 +114,48 @@ pub fn chords(
         out.push(([c[0] + r * a.cos(), c[1] + r * a.sin()], f));
     }
     Ok(())
+}
+
+/// Klipper's `planArc` in the XY plane (z and e follow the fraction, as there).
+fn klipper_chords(
+    start: [f64; 2],
+    end: [f64; 2],
+    offset: [f64; 2],
+    clockwise: bool,
+    mm_per_segment: f64,
+    out: &mut Vec<([f64; 2], f64)>,
+) {
+    let (r_p, r_q) = (-offset[0], -offset[1]);
+    let center_p = start[0] - r_p;
+    let center_q = start[1] - r_q;
+    let rt_alpha = end[0] - center_p;
+    let rt_beta = end[1] - center_q;
+    let mut angular_travel = (r_p * rt_beta - r_q * rt_alpha).atan2(r_p * rt_alpha + r_q * rt_beta);
+    if angular_travel < 0.0 {
+        angular_travel += TAU;
+    }
+    if clockwise {
+        angular_travel -= TAU;
+    }
+    if angular_travel == 0.0 && start == end {
+        angular_travel = TAU;
+    }
+    let radius = r_p.hypot(r_q);
+    let flat_mm = radius * angular_travel;
+    let segments = (flat_mm.abs() / mm_per_segment).floor().max(1.0);
+    let n = (segments as usize).min(MAX_CHORDS);
+    let theta_per_segment = angular_travel / segments;
+    for i in 1..=n {
+        if i == n {
+            out.push((end, 1.0));
+            break;
+        }
+        let c_theta = i as f64 * theta_per_segment;
+        let (sin_ti, cos_ti) = c_theta.sin_cos();
+        let rp = -offset[0] * cos_ti + offset[1] * sin_ti;
+        let rq = -offset[0] * sin_ti - offset[1] * cos_ti;
+        out.push(([center_p + rp, center_q + rq], i as f64 / segments));
+    }
 }
 
 /// Centre of the R-form arc: on the perpendicular bisector of the chord, to the right of
@@ -132,7 +196,7 @@ mod tests {
 
     fn run(start: [f64; 2], end: [f64; 2], c: Centre, cw: bool, tol: f64) -> Vec<([f64; 2], f64)> {
         let mut out = Vec::new();
-        chords(start, end, c, cw, 0, tol, &mut out).unwrap();
+        chords(start, end, c, cw, 0, Segmentation::Tolerance(tol), &mut out).unwrap();
         out
     }
 
@@ -189,6 +253,28 @@ mod tests {
     }
 
     #[test]
+    fn klipper_segments_arcs_by_length_and_ignores_turns() {
+        // A half circle of radius 10 (31.4 mm): ⌊31.4⌋ = 31 chords of 1 mm resolution.
+        let mut out = Vec::new();
+        chords(
+            [0.0, 0.0],
+            [20.0, 0.0],
+            Centre::Offset([10.0, 0.0]),
+            true,
+            3,
+            Segmentation::Length(1.0),
+            &mut out,
+        )
+        .unwrap();
+        assert_eq!(out.len(), 31);
+        assert_eq!(out.last().unwrap().0, [20.0, 0.0]);
+        for (p, _) in &out {
+            assert!(((p[0] - 10.0).hypot(p[1]) - 10.0).abs() < 1e-9);
+            assert!(p[1] >= -1e-9, "clockwise from (0,0) over the top: {p:?}");
+        }
+    }
+
+    #[test]
     fn radius_form_matches_offset_form() {
         for (cw, r) in [(true, 10.0), (false, 10.0), (true, -10.0), (false, -10.0)] {
             let c = radius_centre([0.0, 0.0], [10.0, 10.0], r, cw).unwrap();
@@ -203,7 +289,7 @@ mod tests {
                 Centre::Radius(r),
                 cw,
                 0,
-                0.001,
+                Segmentation::Tolerance(0.001),
                 &mut out,
             )
             .unwrap();
@@ -233,7 +319,7 @@ mod tests {
             Centre::Radius(2.0),
             true,
             0,
-            0.01,
+            Segmentation::Tolerance(0.01),
             &mut out
         )
         .is_err());
@@ -243,7 +329,7 @@ mod tests {
             Centre::Offset([1.0, 0.0]),
             true,
             0,
-            0.01,
+            Segmentation::Tolerance(0.01),
             &mut out
         )
         .unwrap_err()
@@ -254,7 +340,7 @@ mod tests {
             Centre::Offset([0.0, 0.0]),
             true,
             0,
-            0.01,
+            Segmentation::Tolerance(0.01),
             &mut out
         )
         .is_err());

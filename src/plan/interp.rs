@@ -21,8 +21,8 @@
 
 use std::collections::BTreeMap;
 
-use super::arc::{self, Centre};
-use super::{Block, CornerLimits, Move, MoveKind, PlanError, StopReason};
+use super::arc::{self, Centre, Segmentation};
+use super::{Block, CornerLimits, FirmwareLimits, Move, MoveKind, PlanError, StopReason};
 use crate::gcode::{SlicerInfo, Statement, SyntaxError};
 use crate::profile::{AxisLimits, Flavor, PlannerSettings, Profile, E, X, Y, Z};
 
@@ -32,8 +32,8 @@ pub const MAX_FEED_MM_S: f64 = 10_000.0;
 pub const MAX_COORDINATE_MM: f64 = 100_000.0;
 /// Feedrate before the first `F` (mm/s), Marlin's and Klipper's default.
 pub const DEFAULT_FEED_MM_S: f64 = 25.0;
-/// Moves shorter than this in x/y/z are extruder-only (mm).
-const MIN_XYZ_MM: f64 = 1e-6;
+/// Moves shorter than this in x/y/z are extruder-only (mm; Klipper's threshold).
+const MIN_XYZ_MM: f64 = 1e-9;
 /// Extruder moves shorter than this are no move at all (mm).
 const MIN_E_MM: f64 = 1e-9;
 const MM_PER_INCH: f64 = 25.4;
@@ -136,6 +136,9 @@ pub struct Interpreter {
     retracted: bool,
     stats: InterpreterStats,
     chords: Vec<([f64; 2], f64)>,
+    /// The limits the firmware has in force (set by the file, not capped).
+    fw: FirmwareLimits,
+    arcs: Segmentation,
 }
 
 /// Builds the error for a syntax problem of a line.
@@ -190,7 +193,20 @@ impl Interpreter {
             retracted: false,
             stats: InterpreterStats::default(),
             chords: Vec::new(),
+            fw: FirmwareLimits::from_profile(profile),
+            arcs: Segmentation::Tolerance(profile.planner.arc_tolerance_mm),
         }
+    }
+
+    /// Cuts arcs as the firmware does (fixed-length chords) instead of within the
+    /// profile's chord tolerance.
+    pub fn firmware_arcs(&mut self, chord_mm: f64) {
+        self.arcs = Segmentation::Length(chord_mm);
+    }
+
+    /// The limits the firmware has in force now.
+    pub fn firmware_limits(&self) -> FirmwareLimits {
+        self.fw
     }
 
     /// Current machine position `[x, y, z, e]` (mm).
@@ -339,6 +355,46 @@ impl Interpreter {
         }
     }
 
+    fn limits_changed(&mut self, out: &mut Out) -> Result<(), PlanError> {
+        out(Block::Limits(self.fw))
+    }
+
+    /// Refuses a move whose end lies outside the profile's travel range, as Klipper does
+    /// ("Move out of range"); `column` points at the offending word, or the command.
+    fn check_range(
+        &self,
+        line_no: u64,
+        bytes: &[u8],
+        st: &Statement,
+        default_column: u32,
+        target: &[f64; 4],
+    ) -> Result<(), PlanError> {
+        for (i, letter) in [(X, b'X'), (Y, b'Y'), (Z, b'Z')] {
+            let l = &self.axis[i];
+            if l.in_range(target[i], RANGE_SLACK_MM) {
+                continue;
+            }
+            let column = st.word(letter).map_or(default_column, |w| w.span.column());
+            let (side, bound) = if target[i] < l.position_min_mm {
+                ("below position_min_mm", l.position_min_mm)
+            } else {
+                ("above position_max_mm", l.position_max_mm)
+            };
+            return Err(input_error(
+                line_no,
+                bytes,
+                column,
+                format!(
+                    "move out of range: {} = {} mm is {side} {bound} of the profile (axes.{}.limits)",
+                    ['x', 'y', 'z'][i],
+                    fmt_mm(target[i]),
+                    ['x', 'y', 'z'][i],
+                ),
+            ));
+        }
+        Ok(())
+    }
+
     fn unknown(&mut self, name: String) {
         *self.stats.unknown.entry(name).or_default() += 1;
     }
@@ -379,7 +435,9 @@ impl Interpreter {
                 checked()?;
                 for (i, v) in self.axis_values(line_no, bytes, st, 1.0)? {
                     self.file_accel[i] = v;
+                    self.fw.axis_accel_mm_s2[i] = v;
                 }
+                self.limits_changed(out)?;
             }
             203 => {
                 checked()?;
@@ -390,17 +448,29 @@ impl Interpreter {
                 };
                 for (i, v) in self.axis_values(line_no, bytes, st, scale)? {
                     self.file_velocity[i] = v;
+                    self.fw.axis_velocity_mm_s[i] = v;
                 }
+                self.limits_changed(out)?;
             }
             204 => {
                 checked()?;
                 self.m204(line_no, bytes, st)?;
+                self.limits_changed(out)?;
             }
             205 | 566 => {
                 checked()?;
                 let scale = if n == 566 { 1.0 / 60.0 } else { 1.0 };
                 let steps = self.axis_values(line_no, bytes, st, scale)?;
                 if !steps.is_empty() {
+                    let mut j = self.fw.jerk_mm_s.unwrap_or([f64::INFINITY; 4]);
+                    for &(i, v) in &steps {
+                        j[i] = v;
+                    }
+                    self.fw.jerk_mm_s = Some(j);
+                    if st.word(b'J').is_none() {
+                        // Classic jerk set: Marlin builds with one rule or the other.
+                        self.fw.junction_deviation_mm = None;
+                    }
                     let mut s = self
                         .corner
                         .max_velocity_step_mm_s
@@ -416,6 +486,8 @@ impl Interpreter {
                 }
                 if n == 205 {
                     if let Some(jd) = positive_word(line_no, bytes, st, b'J')? {
+                        self.fw.junction_deviation_mm = Some(jd);
+                        self.fw.jerk_mm_s = None;
                         // Marlin's junction deviation, as the equivalent square-corner velocity.
                         let accel = self
                             .print_accel
@@ -429,6 +501,7 @@ impl Interpreter {
                             });
                     }
                 }
+                self.limits_changed(out)?;
             }
             220 => {
                 checked()?;
@@ -475,20 +548,26 @@ impl Interpreter {
                 self.print_accel = a;
                 self.travel_accel = a;
                 self.retract_accel = a;
+                self.fw.accel_mm_s2 = a;
             }
         } else {
             if let Some(s) = s {
                 self.print_accel = s;
                 self.travel_accel = s;
+                self.fw.print_accel_mm_s2 = s;
+                self.fw.travel_accel_mm_s2 = s;
             }
             if let Some(p) = p {
                 self.print_accel = p;
+                self.fw.print_accel_mm_s2 = p;
             }
             if let Some(t) = t {
                 self.travel_accel = t;
+                self.fw.travel_accel_mm_s2 = t;
             }
             if let Some(r) = r {
                 self.retract_accel = r;
+                self.fw.retract_accel_mm_s2 = r;
             }
         }
         Ok(())
@@ -526,11 +605,13 @@ impl Interpreter {
                 }
                 if let Some(v) = param_value(line_no, bytes, st, "VELOCITY")? {
                     self.path_velocity = v;
+                    self.fw.velocity_mm_s = v;
                 }
                 if let Some(a) = param_value(line_no, bytes, st, "ACCEL")? {
                     self.print_accel = a;
                     self.travel_accel = a;
                     self.retract_accel = a;
+                    self.fw.accel_mm_s2 = a;
                 }
                 if let Some(scv) = param_value(line_no, bytes, st, "SQUARE_CORNER_VELOCITY")? {
                     self.corner.square_corner_velocity_mm_s =
@@ -538,8 +619,12 @@ impl Interpreter {
                             Some(p) => scv.min(p),
                             None => scv,
                         });
+                    self.fw.square_corner_velocity_mm_s = scv;
                 }
-                Ok(())
+                if let Some(r) = ratio_value(line_no, bytes, st, "MINIMUM_CRUISE_RATIO")? {
+                    self.fw.minimum_cruise_ratio = r;
+                }
+                self.limits_changed(out)
             }
             "TEMPERATURE_WAIT" => self.stop(line_no, StopReason::WaitForTemperature, out),
             "PAUSE" | "M600" => self.stop(line_no, StopReason::Pause, out),
@@ -644,6 +729,8 @@ impl Interpreter {
     ) -> Result<(), PlanError> {
         self.read_feed(line_no, bytes, st)?;
         let target = self.target(line_no, bytes, st)?;
+        let column = st.command.map_or(1, |c| c.span().column());
+        self.check_range(line_no, bytes, st, column, &target)?;
         if self.move_to(
             line_no,
             target,
@@ -712,6 +799,7 @@ impl Interpreter {
             max_accel_mm_s2: a,
             max_jerk_mm_s3: j,
             corner: self.corner,
+            feed_mm_s,
         };
         self.pos = target;
         self.stats.segments += 1;
@@ -783,7 +871,7 @@ impl Interpreter {
             centre,
             clockwise,
             turns,
-            self.planner.arc_tolerance_mm,
+            self.arcs,
             &mut chords,
         );
         if let Err(message) = result {
@@ -799,6 +887,10 @@ impl Interpreter {
                 start[2] + (target[2] - start[2]) * f,
                 start[3] + (target[3] - start[3]) * f,
             ];
+            if let Err(e) = self.check_range(line_no, bytes, st, column, &to) {
+                self.chords = chords;
+                return Err(e);
+            }
             moved |= self.move_to(line_no, to, feed, true, None, out)?;
             self.stats.arc_segments += 1;
         }
@@ -953,6 +1045,52 @@ fn positive_word(
                 format!("missing value for {}", letter as char),
             )),
         },
+    }
+}
+
+/// Rounding room of the travel-range check (mm): coordinates converted from inches.
+const RANGE_SLACK_MM: f64 = 1e-9;
+
+fn fmt_mm(v: f64) -> String {
+    let s = format!("{v:.4}");
+    let s = s.trim_end_matches('0').trim_end_matches('.');
+    s.to_owned()
+}
+
+/// A numeric extended parameter in [0, 1), if present.
+fn ratio_value(
+    line_no: u64,
+    bytes: &[u8],
+    st: &Statement,
+    name: &str,
+) -> Result<Option<f64>, PlanError> {
+    let Some(p) = st
+        .params
+        .iter()
+        .rev()
+        .find(|p| p.name.of(bytes).eq_ignore_ascii_case(name.as_bytes()))
+    else {
+        return Ok(None);
+    };
+    let column = p.value.map_or(p.name.column(), |v| v.column());
+    let text = p
+        .value
+        .map(|v| String::from_utf8_lossy(v.of(bytes)).into_owned())
+        .unwrap_or_default();
+    match text.parse::<f64>() {
+        Ok(v) if (0.0..1.0).contains(&v) => Ok(Some(v)),
+        Ok(v) => Err(input_error(
+            line_no,
+            bytes,
+            column,
+            format!("{name} must be at least 0 and below 1, got {v}"),
+        )),
+        Err(_) => Err(input_error(
+            line_no,
+            bytes,
+            column,
+            format!("bad number '{text}' for {name}"),
+        )),
     }
 }
 

@@ -283,6 +283,7 @@ mod tests {
                 max_velocity_step_mm_s: None,
                 extruder_corner_velocity_mm_s: 1.0,
             },
+            feed_mm_s: 80.0,
         }
     }
 

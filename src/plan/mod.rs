@@ -29,6 +29,7 @@
 //! `klippy/extras/gcode_arcs.py`; Marlin `planner.cpp` (classic jerk, junction deviation).
 
 mod arc;
+pub mod firmware;
 mod interp;
 mod lookahead;
 mod sample;
@@ -37,6 +38,7 @@ mod summary;
 
 use std::io::BufRead;
 
+pub use firmware::{Law, Planner};
 pub use interp::{syntax_error, CoordFrame, Interpreter, InterpreterStats};
 pub use lookahead::{junction_speed, ItemSink, Lookahead, MAX_QUEUE};
 pub use sample::{Lend, Sample, SampleSink, Sampler};
@@ -116,6 +118,9 @@ pub struct Move {
     pub max_jerk_mm_s3: f64,
     /// Corner rule for the junction into this move.
     pub corner: CornerLimits,
+    /// The speed the line asks for (mm/s): its feedrate times the `M220` factor, before
+    /// any limit (firmware planners apply their own limits to it).
+    pub feed_mm_s: f64,
 }
 
 impl Move {
@@ -162,6 +167,65 @@ impl Move {
     }
 }
 
+/// The motion limits a firmware has in force, as the file sets them (`M201`, `M203`,
+/// `M204`, `M205`, `M566`, `SET_VELOCITY_LIMIT`): unlike the planner's own limits these are
+/// not capped by the profile — a firmware obeys what the file sets. Starts from the
+/// printer's configuration (the profile).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FirmwareLimits {
+    /// Klipper's `max_velocity`: the path speed limit (mm/s).
+    pub velocity_mm_s: f64,
+    /// Klipper's `max_accel` (mm/s²).
+    pub accel_mm_s2: f64,
+    /// Klipper's `square_corner_velocity` (mm/s).
+    pub square_corner_velocity_mm_s: f64,
+    /// Klipper's `minimum_cruise_ratio`.
+    pub minimum_cruise_ratio: f64,
+    /// Marlin's per-axis maximum feedrates `[x, y, z, e]` (mm/s, `M203`).
+    pub axis_velocity_mm_s: [f64; 4],
+    /// Marlin's per-axis maximum accelerations (mm/s², `M201`).
+    pub axis_accel_mm_s2: [f64; 4],
+    /// Marlin's print, travel and retract accelerations (mm/s², `M204 P/T/R`).
+    pub print_accel_mm_s2: f64,
+    /// See `print_accel_mm_s2`.
+    pub travel_accel_mm_s2: f64,
+    /// See `print_accel_mm_s2`.
+    pub retract_accel_mm_s2: f64,
+    /// Marlin's classic jerk per axis (mm/s, `M205 X/Y/Z/E`), when that rule is in force.
+    pub jerk_mm_s: Option<[f64; 4]>,
+    /// Marlin's junction deviation (mm, `M205 J`), when that rule is in force.
+    pub junction_deviation_mm: Option<f64>,
+}
+
+impl FirmwareLimits {
+    /// The printer's configured limits, from the profile.
+    pub fn from_profile(p: &Profile) -> FirmwareLimits {
+        let ax = p.axes.limits();
+        let v = ax[0].velocity_mm_s.max(ax[1].velocity_mm_s);
+        let a = ax[0].acceleration_mm_s2.max(ax[1].acceleration_mm_s2);
+        let scv = p.planner.square_corner_velocity_mm_s;
+        let jerk = p.planner.max_velocity_step_mm_s;
+        FirmwareLimits {
+            velocity_mm_s: v,
+            accel_mm_s2: a,
+            square_corner_velocity_mm_s: scv.unwrap_or(5.0),
+            minimum_cruise_ratio: p.firmware.minimum_cruise_ratio,
+            axis_velocity_mm_s: std::array::from_fn(|i| ax[i].velocity_mm_s),
+            axis_accel_mm_s2: std::array::from_fn(|i| ax[i].acceleration_mm_s2),
+            print_accel_mm_s2: a,
+            travel_accel_mm_s2: a,
+            retract_accel_mm_s2: ax[3].acceleration_mm_s2,
+            jerk_mm_s: jerk,
+            // Marlin's junction deviation equivalent to the square-corner velocity (the
+            // two rules are the same formula: jd = scv²(√2 − 1)/a).
+            junction_deviation_mm: match (jerk, scv) {
+                (None, Some(scv)) => Some(scv * scv * (std::f64::consts::SQRT_2 - 1.0) / a),
+                _ => None,
+            },
+        }
+    }
+}
+
 /// Why the machine comes to rest.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum StopReason {
@@ -181,6 +245,9 @@ pub enum StopReason {
     Unknown,
     /// End of file.
     EndOfFile,
+    /// The firmware's look-ahead ran dry and it stopped to re-synchronise (Klipper's
+    /// runout flush): not in the file, an artefact of how the firmware was fed.
+    FirmwareStall,
 }
 
 impl StopReason {
@@ -195,6 +262,7 @@ impl StopReason {
             StopReason::WaitForMoves => "wait_for_moves",
             StopReason::Unknown => "unknown_command",
             StopReason::EndOfFile => "end_of_file",
+            StopReason::FirmwareStall => "firmware_stall",
         }
     }
 }
@@ -218,6 +286,8 @@ pub enum Block {
         /// Why.
         reason: StopReason,
     },
+    /// The firmware's limits changed (read only by the firmware planners).
+    Limits(FirmwareLimits),
 }
 
 /// A move with its timing.
@@ -283,6 +353,7 @@ impl<S: ItemSink> Lookahead<S> {
             Block::Move(mv) => self.push_move(mv),
             Block::Dwell { seconds, line } => self.dwell(seconds, line),
             Block::Stop { line, reason } => self.stop(line, reason),
+            Block::Limits(_) => Ok(()),
         }
     }
 }
@@ -301,31 +372,55 @@ impl<S: ItemSink> ItemSink for Tee<'_, S> {
 }
 
 /// Runs interpretation and look-ahead over a whole G-code stream, handing every plan
-/// item to `sink`. Returns the summary and the interpreter's statistics.
+/// item to `sink`, with the profile's motion law. Returns the summary and the sink.
 pub fn plan_items<R: BufRead, S: ItemSink>(
     input: R,
     profile: &Profile,
     sink: S,
 ) -> Result<(PlanSummary, S), PlanError> {
+    plan_items_with(input, profile, Law::of_profile(profile), sink)
+}
+
+/// [`plan_items`] with a given motion law (the firmware's, to predict how a printer runs
+/// a file).
+pub fn plan_items_with<R: BufRead, S: ItemSink>(
+    input: R,
+    profile: &Profile,
+    law: Law,
+    sink: S,
+) -> Result<(PlanSummary, S), PlanError> {
     let mut interp = Interpreter::new(profile);
+    if law != Law::SCurve {
+        interp.firmware_arcs(profile.firmware.arc_resolution_mm);
+    }
     let mut summary = PlanSummary::new(profile);
     let mut reader = LineReader::new(input);
     let mut st = Statement::default();
-    let sink = {
-        let mut la = Lookahead::new(Tee {
-            summary: &mut summary,
-            next: sink,
-        });
-        while let Some((line_no, bytes, _)) = reader.next_line()? {
+    let (sink, host) = {
+        let mut la = Planner::new(
+            law,
+            profile,
+            Tee {
+                summary: &mut summary,
+                next: sink,
+            },
+        );
+        let mut read = 0u64;
+        while let Some((line_no, bytes, ending)) = reader.next_line()? {
+            read += (bytes.len() + ending.as_bytes().len()) as u64;
+            la.bytes_read(read)?;
             lex_line(bytes, &mut st).map_err(|e| interp::syntax_error(line_no, bytes, &e))?;
             interp.interpret(line_no, bytes, &st, &mut |b| la.push(b))?;
         }
         let last = interp.last_line();
         interp.finish(&mut |b| la.push(b))?;
         la.stop(last, StopReason::EndOfFile)?;
-        la.into_sink().next
+        let host = la.host_stats();
+        (la.into_sink().next, host)
     };
     summary.finish(interp.stats(), reader.bytes_read());
+    summary.motion_law = law.name();
+    summary.firmware_host = host;
     Ok((summary, sink))
 }
 
@@ -335,9 +430,19 @@ pub fn plan_reader<R: BufRead, S: SampleSink>(
     profile: &Profile,
     samples: S,
 ) -> Result<PlanSummary, PlanError> {
+    plan_reader_with(input, profile, Law::of_profile(profile), samples)
+}
+
+/// [`plan_reader`] with a given motion law.
+pub fn plan_reader_with<R: BufRead, S: SampleSink>(
+    input: R,
+    profile: &Profile,
+    law: Law,
+    samples: S,
+) -> Result<PlanSummary, PlanError> {
     let start = Interpreter::new(profile).machine_position();
     let sampler = Sampler::new(profile.sample_time_s, start, samples);
-    let (mut summary, sampler) = plan_items(input, profile, sampler)?;
+    let (mut summary, sampler) = plan_items_with(input, profile, law, sampler)?;
     let (_, n) = sampler.finish()?;
     summary.samples = n;
     Ok(summary)

@@ -249,6 +249,46 @@ impl SCurve {
         curve
     }
 
+    /// A constant-acceleration (trapezoidal) profile as Marlin and Klipper run a move:
+    /// `accel_t` s accelerating at `accel` from `v0`, `cruise_t` s at `v_cruise`, `decel_t` s
+    /// decelerating at `accel`; jerk is unbounded at the phase changes.
+    pub fn trapezoid(
+        length: f64,
+        v0: f64,
+        v_cruise: f64,
+        v1: f64,
+        accel: f64,
+        [accel_t, cruise_t, decel_t]: [f64; 3],
+    ) -> SCurve {
+        let mut curve = SCurve {
+            phases: [Phase::default(); 7],
+            ends: [0.0; 7],
+            count: 0,
+            duration_s: 0.0,
+            length_mm: length,
+            v_entry: v0,
+            v_peak: v_cruise,
+            v_exit: v1,
+            a_peak: 0.0,
+            j_peak: 0.0,
+        };
+        let (mut t, mut s, mut v) = (0.0, 0.0, v0);
+        if accel_t > 0.0 {
+            curve.push(&mut t, &mut s, &mut v, accel, 0.0, accel_t);
+            curve.a_peak = accel;
+        }
+        v = v_cruise;
+        if cruise_t > 0.0 {
+            curve.push(&mut t, &mut s, &mut v, 0.0, 0.0, cruise_t);
+        }
+        if decel_t > 0.0 {
+            curve.push(&mut t, &mut s, &mut v, -accel, 0.0, decel_t);
+            curve.a_peak = accel;
+        }
+        curve.duration_s = t;
+        curve
+    }
+
     /// A ramp from `*v` to `target` (up or down).
     fn ramp(&mut self, t: &mut f64, s: &mut f64, v: &mut f64, target: f64, a: f64, j: f64) {
         let dv = target - *v;
@@ -323,6 +363,17 @@ mod tests {
 
     const A: f64 = 8000.0;
     const J: f64 = 1e6;
+
+    #[test]
+    fn trapezoid_covers_its_length_in_its_time() {
+        // 10 mm: 0 → 100 mm/s at 2000 mm/s² (2.5 mm, 0.05 s), cruise 5 mm, down to 0.
+        let c = SCurve::trapezoid(10.0, 0.0, 100.0, 0.0, 2000.0, [0.05, 0.05, 0.05]);
+        assert!((c.duration_s - 0.15).abs() < 1e-12);
+        let (s_mid, v_mid, a_mid) = c.eval(0.075);
+        assert!((s_mid - 5.0).abs() < 1e-9 && (v_mid - 100.0).abs() < 1e-9 && a_mid == 0.0);
+        let (s_end, v_end, _) = c.eval(0.15 - 1e-12);
+        assert!((s_end - 10.0).abs() < 1e-6 && v_end.abs() < 1e-6);
+    }
 
     #[test]
     fn ramp_shapes() {

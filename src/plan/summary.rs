@@ -80,6 +80,11 @@ pub struct PlanSummary {
     pub unknown_commands: BTreeMap<String, u64>,
     /// Human-readable warnings.
     pub warnings: Vec<String>,
+    /// The motion law planned with (`scurve`, `klipper`, `klipper-batch`, `marlin`).
+    pub motion_law: &'static str,
+    /// What Klipper's host did, when planned with Klipper's batch timing.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub firmware_host: Option<super::firmware::HostStats>,
     #[serde(skip)]
     peaks_arr: [AxisPeaks; 4],
     #[serde(skip)]

@@ -107,6 +107,23 @@ pub struct AxisLimits {
     pub acceleration_mm_s2: f64,
     /// Maximum jerk d³x/dt³ (mm/s³).
     pub jerk_mm_s3: f64,
+    /// Lowest position the axis may be commanded to (mm; Klipper's `position_min`, Marlin's
+    /// software endstop), −∞ when the profile gives none.
+    pub position_min_mm: f64,
+    /// Highest position (mm; Klipper's `position_max`), +∞ when the profile gives none.
+    pub position_max_mm: f64,
+}
+
+impl AxisLimits {
+    /// Whether the profile gives this axis a travel range.
+    pub fn has_travel_range(&self) -> bool {
+        self.position_min_mm.is_finite() || self.position_max_mm.is_finite()
+    }
+
+    /// Whether `pos_mm` lies inside the travel range (with `slack_mm` of rounding room).
+    pub fn in_range(&self, pos_mm: f64, slack_mm: f64) -> bool {
+        pos_mm >= self.position_min_mm - slack_mm && pos_mm <= self.position_max_mm + slack_mm
+    }
 }
 
 /// A motion axis the controllers shape (x or y).
@@ -171,6 +188,50 @@ pub struct PlannerSettings {
     pub retract_length_mm: f64,
     /// Firmware retraction speed (mm/s).
     pub retract_velocity_mm_s: f64,
+    /// Which motion law plans the file (`motion_law`: `"scurve"` or `"firmware"`).
+    pub motion_law: MotionLaw,
+}
+
+/// How the planner turns moves into motion (`planner.motion_law`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MotionLaw {
+    /// Jerk-limited S-curves with exact look-ahead (the project's own planner, the default).
+    SCurve,
+    /// The firmware's own: constant-acceleration trapezoids with its look-ahead and junction
+    /// rules (`firmware.flavor` says which firmware), as the printer really runs the file.
+    Firmware,
+}
+
+/// The extruder as the firmware checks moves against it (Klipper `[extruder]`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExtruderSettings {
+    /// Nozzle diameter (mm).
+    pub nozzle_diameter_mm: f64,
+    /// Filament diameter (mm).
+    pub filament_diameter_mm: f64,
+    /// Largest extrusion cross-section a move may ask for (mm²; Klipper's
+    /// `max_extrude_cross_section`, default 4·nozzle²).
+    pub max_extrude_cross_section_mm2: f64,
+    /// Longest extruder-only move (mm; Klipper's `max_extrude_only_distance`, default 50).
+    pub max_extrude_only_distance_mm: f64,
+    /// Speed limit of extruder-only moves and retractions (mm/s of filament; Klipper's
+    /// `max_extrude_only_velocity`; default the extruder's velocity limit).
+    pub max_extrude_only_velocity_mm_s: f64,
+    /// Acceleration limit of extruder-only moves and retractions (mm/s²; default the
+    /// extruder's acceleration limit).
+    pub max_extrude_only_accel_mm_s2: f64,
+}
+
+impl ExtruderSettings {
+    /// Filament cross-section area (mm²).
+    pub fn filament_area_mm2(&self) -> f64 {
+        std::f64::consts::PI * 0.25 * self.filament_diameter_mm * self.filament_diameter_mm
+    }
+
+    /// Largest mm of filament per mm of path (Klipper's `max_extrude_ratio`).
+    pub fn max_extrude_ratio(&self) -> f64 {
+        self.max_extrude_cross_section_mm2 / self.filament_area_mm2()
+    }
 }
 
 /// Firmware the shaped file is written for.
@@ -200,6 +261,15 @@ pub struct FirmwareSettings {
     /// Square-corner velocity (Klipper) or classic jerk (Marlin `M205 X/Y`) the shaped
     /// file sets (mm/s).
     pub corner_velocity_mm_s: Option<f64>,
+    /// Klipper's `minimum_cruise_ratio` in the printer's configuration (default 0.5, as in
+    /// Klipper): the firmware law of the original file uses it until the file sets another.
+    pub minimum_cruise_ratio: f64,
+    /// Marlin's planner buffer (`BLOCK_BUFFER_SIZE`, default 16): its look-ahead spans only
+    /// the moves in the buffer.
+    pub block_buffer_size: usize,
+    /// Length of the chords the firmware cuts `G2`/`G3` into (mm; Klipper's `[gcode_arcs]
+    /// resolution`, Marlin's `MM_PER_ARC_SEGMENT`; default 1).
+    pub arc_resolution_mm: f64,
 }
 
 /// The x/y limits a shaped file sets in the firmware.
@@ -248,6 +318,8 @@ pub struct Profile {
     pub planner: PlannerSettings,
     /// Firmware settings.
     pub firmware: FirmwareSettings,
+    /// The extruder's move checks.
+    pub extruder: ExtruderSettings,
     /// The JSON it was read from, with every key (including ones this crate ignores).
     pub raw: serde_json::Value,
 }
@@ -256,11 +328,15 @@ const DEFAULT_Z_LIMITS: AxisLimits = AxisLimits {
     velocity_mm_s: 10.0,
     acceleration_mm_s2: 500.0,
     jerk_mm_s3: 100_000.0,
+    position_min_mm: f64::NEG_INFINITY,
+    position_max_mm: f64::INFINITY,
 };
 const DEFAULT_E_LIMITS: AxisLimits = AxisLimits {
     velocity_mm_s: 60.0,
     acceleration_mm_s2: 5000.0,
     jerk_mm_s3: 1_000_000.0,
+    position_min_mm: f64::NEG_INFINITY,
+    position_max_mm: f64::INFINITY,
 };
 const DEFAULT_SQUARE_CORNER_VELOCITY_MM_S: f64 = 5.0;
 
@@ -320,7 +396,22 @@ impl Profile {
             None => DEFAULT_Z_LIMITS,
         };
         let e = match axes.opt("e") {
-            Some(n) => limits(&n.object()?.req("limits")?)?,
+            Some(n) => {
+                let l = n.object()?.req("limits")?;
+                let e = limits(&l)?;
+                if e.has_travel_range() {
+                    let o = l.object()?;
+                    let key = if o.opt("position_min_mm").is_some() {
+                        "position_min_mm"
+                    } else {
+                        "position_max_mm"
+                    };
+                    return Err(o
+                        .req(key)?
+                        .error("the extruder has no travel range; give it for x, y or z"));
+                }
+                e
+            }
             None => DEFAULT_E_LIMITS,
         };
         let planner = match root.opt("planner") {
@@ -329,20 +420,16 @@ impl Profile {
         };
         let firmware = match root.opt("firmware") {
             Some(n) => firmware(&n)?,
-            None => FirmwareSettings {
-                flavor: Flavor::Marlin,
-                max_segments_per_s: 1000.0,
-                max_velocity_mm_s: None,
-                max_acceleration_mm_s2: None,
-                corner_velocity_mm_s: None,
-            },
+            None => firmware_defaults(),
         };
+        let extruder = extruder(root.opt("extruder"), &e)?;
         Ok(Profile {
             name,
             sample_time_s,
             axes: Axes { x, y, z, e },
             planner,
             firmware,
+            extruder,
             raw,
         })
     }
@@ -400,10 +487,25 @@ fn motion_axis(node: &Node) -> Result<MotionAxis, PathError> {
 
 fn limits(node: &Node) -> Result<AxisLimits, PathError> {
     let l = node.object()?;
+    let position_min_mm = match l.opt("position_min_mm") {
+        Some(n) => n.finite()?,
+        None => f64::NEG_INFINITY,
+    };
+    let position_max_mm = match l.opt("position_max_mm") {
+        Some(n) => n.finite()?,
+        None => f64::INFINITY,
+    };
+    if position_max_mm <= position_min_mm {
+        return Err(l.req("position_max_mm")?.error(format!(
+            "position_max_mm {position_max_mm} must be above position_min_mm {position_min_mm}"
+        )));
+    }
     Ok(AxisLimits {
         velocity_mm_s: l.req("velocity_mm_s")?.positive()?,
         acceleration_mm_s2: l.req("acceleration_mm_s2")?.positive()?,
         jerk_mm_s3: l.req("jerk_mm_s3")?.positive()?,
+        position_min_mm,
+        position_max_mm,
     })
 }
 
@@ -417,6 +519,7 @@ fn planner_defaults() -> PlannerSettings {
         home_position_mm: [0.0; 3],
         retract_length_mm: 0.8,
         retract_velocity_mm_s: 35.0,
+        motion_law: MotionLaw::SCurve,
     }
 }
 
@@ -460,6 +563,17 @@ fn planner(node: &Node) -> Result<PlannerSettings, PathError> {
             }
         }
     }
+    if let Some(n) = p.opt("motion_law") {
+        s.motion_law = match n.string()? {
+            "scurve" => MotionLaw::SCurve,
+            "firmware" => MotionLaw::Firmware,
+            other => {
+                return Err(n.error(format!(
+                    "unknown motion law '{other}' (expected scurve or firmware)"
+                )))
+            }
+        };
+    }
     if let Some(n) = p.opt("firmware_retract") {
         let o = n.object()?;
         if let Some(v) = o.opt("length_mm") {
@@ -468,6 +582,57 @@ fn planner(node: &Node) -> Result<PlannerSettings, PathError> {
         if let Some(v) = o.opt("velocity_mm_s") {
             s.retract_velocity_mm_s = v.positive()?;
         }
+    }
+    Ok(s)
+}
+
+fn firmware_defaults() -> FirmwareSettings {
+    FirmwareSettings {
+        flavor: Flavor::Marlin,
+        max_segments_per_s: 1000.0,
+        max_velocity_mm_s: None,
+        max_acceleration_mm_s2: None,
+        corner_velocity_mm_s: None,
+        minimum_cruise_ratio: 0.5,
+        block_buffer_size: 16,
+        arc_resolution_mm: 1.0,
+    }
+}
+
+/// Klipper's defaults where the profile is silent, with the extruder's limits for the
+/// extruder-only speed and acceleration (what the planner already uses for such moves).
+fn extruder(node: Option<Node>, e: &AxisLimits) -> Result<ExtruderSettings, PathError> {
+    let mut s = ExtruderSettings {
+        nozzle_diameter_mm: 0.4,
+        filament_diameter_mm: 1.75,
+        max_extrude_cross_section_mm2: f64::NAN,
+        max_extrude_only_distance_mm: 50.0,
+        max_extrude_only_velocity_mm_s: e.velocity_mm_s,
+        max_extrude_only_accel_mm_s2: e.acceleration_mm_s2,
+    };
+    if let Some(n) = node {
+        let o = n.object()?;
+        if let Some(v) = o.opt("nozzle_diameter_mm") {
+            s.nozzle_diameter_mm = v.positive()?;
+        }
+        if let Some(v) = o.opt("filament_diameter_mm") {
+            s.filament_diameter_mm = v.positive()?;
+        }
+        if let Some(v) = o.opt("max_extrude_cross_section_mm2") {
+            s.max_extrude_cross_section_mm2 = v.positive()?;
+        }
+        if let Some(v) = o.opt("max_extrude_only_distance_mm") {
+            s.max_extrude_only_distance_mm = v.non_negative()?;
+        }
+        if let Some(v) = o.opt("max_extrude_only_velocity_mm_s") {
+            s.max_extrude_only_velocity_mm_s = v.positive()?;
+        }
+        if let Some(v) = o.opt("max_extrude_only_accel_mm_s2") {
+            s.max_extrude_only_accel_mm_s2 = v.positive()?;
+        }
+    }
+    if s.max_extrude_cross_section_mm2.is_nan() {
+        s.max_extrude_cross_section_mm2 = 4.0 * s.nozzle_diameter_mm * s.nozzle_diameter_mm;
     }
     Ok(s)
 }
@@ -492,12 +657,38 @@ fn firmware(node: &Node) -> Result<FirmwareSettings, PathError> {
         None => 1000.0,
     };
     let opt = |key: &str| f.opt(key).map(|n| n.positive()).transpose();
+    let d = firmware_defaults();
+    let minimum_cruise_ratio = match f.opt("minimum_cruise_ratio") {
+        Some(n) => {
+            let r = n.non_negative()?;
+            if r >= 1.0 {
+                return Err(n.error(format!("minimum_cruise_ratio must be below 1, got {r}")));
+            }
+            r
+        }
+        None => d.minimum_cruise_ratio,
+    };
+    let block_buffer_size = match f.opt("block_buffer_size") {
+        Some(n) => {
+            let b = n.positive()?;
+            if b < 2.0 || b.fract() != 0.0 || b > 4096.0 {
+                return Err(n.error(format!(
+                    "block_buffer_size must be a whole number from 2 to 4096, got {b}"
+                )));
+            }
+            b as usize
+        }
+        None => d.block_buffer_size,
+    };
     Ok(FirmwareSettings {
         flavor,
         max_segments_per_s,
         max_velocity_mm_s: opt("max_velocity_mm_s")?,
         max_acceleration_mm_s2: opt("max_acceleration_mm_s2")?,
         corner_velocity_mm_s: opt("corner_velocity_mm_s")?,
+        minimum_cruise_ratio,
+        block_buffer_size,
+        arc_resolution_mm: opt("arc_resolution_mm")?.unwrap_or(d.arc_resolution_mm),
     })
 }
 

@@ -390,7 +390,7 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
             match &b {
                 Block::Move(m) if m.kind == MoveKind::Homing => homing += 1,
                 Block::Move(_) => moves += 1,
-                Block::Dwell { .. } | Block::Stop { .. } => {}
+                Block::Dwell { .. } | Block::Stop { .. } | Block::Limits(_) => {}
             }
             la.push(b)
         })?;
