@@ -36,6 +36,7 @@ fn main() {
         tolerance_mm: 0.001,
         sim: SimOptions::default(),
         max_deviation_mm: 5.0,
+        hold_rest_s: hfbf_gcode::shape::DEFAULT_HOLD_REST_S,
     };
     shape_reader(&input[..], &p, &p, &opts, &mut out, &mut map, |_| {}).unwrap();
     let fw = firmware_profile(&p);

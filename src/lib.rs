@@ -25,3 +25,4 @@ pub mod plan;
 pub mod profile;
 pub mod report;
 pub mod shape;
+pub mod verify;

@@ -29,17 +29,34 @@ fn kept_lines(text: &str) -> Vec<&str> {
 }
 
 /// The E word values of motion lines, in order.
+fn e_word(l: &str) -> Option<String> {
+    if !(l.starts_with("G1 ") || l.starts_with("G0 ")) {
+        return None;
+    }
+    l.split(';')
+        .next()
+        .unwrap()
+        .split_whitespace()
+        .find(|w| w.starts_with('E'))
+        .map(|w| format!("{:.5}", w[1..].parse::<f64>().unwrap()))
+}
+
 fn e_values(text: &str) -> Vec<String> {
-    text.lines()
-        .filter(|l| l.starts_with("G1 ") || l.starts_with("G0 "))
-        .filter_map(|l| {
-            l.split(';')
-                .next()
-                .unwrap()
-                .split_whitespace()
-                .find(|w| w.starts_with('E'))
-                .map(|w| format!("{:.5}", w[1..].parse::<f64>().unwrap()))
-        })
+    text.lines().filter_map(e_word).collect()
+}
+
+/// E values of the motion lines that end a run of motion lines (the next line is not a
+/// move): shaped segments may merge across consecutive moves, but every run ends exactly.
+fn run_end_e_values(text: &str) -> Vec<String> {
+    let lines: Vec<&str> = text.lines().collect();
+    let is_move = |l: &str| {
+        l.starts_with("G1 ") || l.starts_with("G0 ") || l.starts_with("G2 ") || l.starts_with("G3 ")
+    };
+    lines
+        .iter()
+        .enumerate()
+        .filter(|(i, l)| is_move(l) && !lines.get(i + 1).is_some_and(|n| is_move(n)))
+        .filter_map(|(_, l)| e_word(l))
         .collect()
 }
 
@@ -89,8 +106,9 @@ fn hybrid_shaping_keeps_every_other_line_and_every_extrusion_and_reduces_the_err
     for w in &want {
         assert!(it.any(|g| g == w), "line {w:?} missing or out of order");
     }
-    // Absolute extrusion (M82): every original E value is reached, in order, exactly.
-    let we = e_values(&original);
+    // Absolute extrusion (M82): every original E value at the end of a run of moves is
+    // reached, in order, exactly.
+    let we = run_end_e_values(&original);
     let ge = e_values(&shaped);
     let mut it = ge.iter();
     for w in &we {

@@ -239,7 +239,8 @@ proptest! {
 
     #[test]
     fn random_programs_with_the_corexy_profile(cmds in prop::collection::vec(cmd(), 1..40)) {
-        check(&cmds, &common::bundled_profile("creality-k1-max"))?;
+        // Random programs go anywhere: the travel range is not what is tested here.
+        check(&cmds, &common::unbounded_profile("creality-k1-max"))?;
     }
 }
 

@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{bundled_profile, real_gcode_files, record_with};
+use common::{bundled_profile, real_gcode_files, record_with, unbounded_profile};
 use hfbf_gcode::gcode::{lex_line, write_line, LineReader, Statement};
 use hfbf_gcode::profile::{Profile, AXIS_NAMES};
 
@@ -44,14 +44,16 @@ fn every_file_plans_within_limits_with_the_default_profile() {
     every_file_plans_within_limits(&Profile::default_profile());
 }
 
+// Every file with every profile, so without the profiles' travel ranges: most files were
+// sliced for another printer (the ranges are tested in firmware_checks.rs).
 #[test]
 fn every_file_plans_within_limits_with_the_bed_slinger_profile() {
-    every_file_plans_within_limits(&bundled_profile("prusa-mk3s"));
+    every_file_plans_within_limits(&unbounded_profile("prusa-mk3s"));
 }
 
 #[test]
 fn every_file_plans_within_limits_with_the_corexy_profile() {
-    every_file_plans_within_limits(&bundled_profile("creality-k1-max"));
+    every_file_plans_within_limits(&unbounded_profile("creality-k1-max"));
 }
 
 fn every_file_plans_within_limits(profile: &Profile) {

@@ -8,6 +8,7 @@ mod plan;
 mod shape;
 mod simulate;
 mod track;
+mod verify;
 
 use std::process::ExitCode;
 
@@ -39,6 +40,8 @@ enum Command {
     Plan(plan::PlanArgs),
     /// Track a reference trajectory with a controller on a virtual printer.
     Track(track::TrackArgs),
+    /// Check a G-code file against the firmware's move rules (Klipper and Marlin).
+    Verify(verify::VerifyArgs),
     /// The paper's Section IV case study: standard vs hybrid FBF.
     Paper(paper::PaperArgs),
 }
@@ -82,6 +85,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Simulate(args)) => simulate::run(args),
         Some(Command::Plan(args)) => plan::run(args),
         Some(Command::Track(args)) => track::run(args),
+        Some(Command::Verify(args)) => verify::run(args),
         Some(Command::Paper(args)) => paper::run(args),
     }
 }

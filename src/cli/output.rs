@@ -25,6 +25,21 @@ impl std::fmt::Display for InputError {
 
 impl std::error::Error for InputError {}
 
+/// `file:line:col: error: message`, the line and a caret under the column.
+pub fn render_at(file: &Path, line: u64, column: u32, message: &str, source_line: &str) -> String {
+    let gutter = line.to_string().len();
+    let caret_pad: String = source_line
+        .chars()
+        .take(column.saturating_sub(1) as usize)
+        .map(|c| if c == '\t' { '\t' } else { ' ' })
+        .collect();
+    format!(
+        "{}:{line}:{column}: error: {message}\n{line} | {source_line}\n{:gutter$} | {caret_pad}^",
+        file.display(),
+        ""
+    )
+}
+
 /// Renders a plan error for a file, with the offending line and a caret under the column.
 pub fn plan_error(file: &Path, e: PlanError) -> anyhow::Error {
     match e {
@@ -33,19 +48,13 @@ pub fn plan_error(file: &Path, e: PlanError) -> anyhow::Error {
             column,
             message,
             source_line,
-        } => {
-            let gutter = line.to_string().len();
-            let caret_pad: String = source_line
-                .chars()
-                .take(column.saturating_sub(1) as usize)
-                .map(|c| if c == '\t' { '\t' } else { ' ' })
-                .collect();
-            anyhow::Error::new(InputError(format!(
-                "{}:{line}:{column}: error: {message}\n{line} | {source_line}\n{:gutter$} | {caret_pad}^",
-                file.display(),
-                ""
-            )))
-        }
+        } => anyhow::Error::new(InputError(render_at(
+            file,
+            line,
+            column,
+            &message,
+            &source_line,
+        ))),
         PlanError::Io(err) => {
             anyhow::Error::new(err).context(format!("reading {}", file.display()))
         }

@@ -15,9 +15,11 @@ use super::output::{
 use crate::control::track::Controller;
 use crate::io::recording::RecordingReader;
 use crate::model::SimOptions;
+use crate::plan::firmware::{HostStats, HostTiming};
+use crate::plan::Law;
 use crate::profile::Profile;
 use crate::report::sim::{simulate_original, simulate_pair, ReportError, RunReport};
-use crate::shape::{firmware_profile, shape_reader_with, ShapeError, ShapeOptions, ShapeStats};
+use crate::shape::{shape_reader_with, ShapeError, ShapeOptions, ShapeStats};
 
 /// Options shared by every shaping command.
 #[derive(Debug, Args, Clone)]
@@ -45,6 +47,11 @@ pub struct ShapeSettings {
     /// Largest distance between the emitted segments and the shaped command (mm).
     #[arg(long, value_name = "MM", default_value_t = 0.001)]
     pub tolerance: f64,
+    /// Rest the x/y command keeps around each retraction, unretraction or prime (ms, at
+    /// most the move's own time): the command settles there and holds still at its
+    /// quietest instant while the extruder moves, as written. Extra print time.
+    #[arg(long, value_name = "MS", default_value_t = 1000.0 * crate::shape::DEFAULT_HOLD_REST_S)]
+    pub hold_rest_ms: f64,
     /// No progress bar and no warnings on stderr.
     #[arg(short, long)]
     pub quiet: bool,
@@ -100,9 +107,34 @@ pub struct ShapeReport {
     pub original: RunReport,
     pub shaped: RunReport,
     pub segments: ShapeStats,
+    /// How the printer's own firmware runs both files.
+    pub firmware: FirmwareTiming,
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub compare: Vec<CompareRow>,
     pub settings: ReportSettings,
+}
+
+/// Print times as the firmware runs the files (its motion law and, for Klipper, its
+/// host's look-ahead flushes as in batch mode) beside the time the shaper intended.
+#[derive(Debug, Clone, Serialize)]
+pub struct FirmwareTiming {
+    /// The firmware law (`klipper-batch`, `marlin`).
+    pub law: &'static str,
+    /// The original file (s).
+    pub original_s: f64,
+    /// The shaped file (s).
+    pub shaped_s: f64,
+    /// The shaped command's own duration: what the shaper meant the shaped file to take (s).
+    pub command_s: f64,
+    /// `shaped_s` against `command_s` (%): how faithfully the firmware runs the timing.
+    pub shaped_vs_command_pct: f64,
+    /// `shaped_s` against `original_s` (%).
+    pub shaped_vs_original_pct: f64,
+    /// Klipper's host on the original and on the shaped file (stalls, full stops).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub original_host: Option<HostStats>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub shaped_host: Option<HostStats>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -137,6 +169,7 @@ pub struct Job {
     pub quiet: bool,
     pub recording: Option<PathBuf>,
     pub max_deviation_mm: f64,
+    pub hold_rest_s: f64,
 }
 
 impl Job {
@@ -158,6 +191,12 @@ impl Job {
                 s.tolerance
             );
         }
+        if !(s.hold_rest_ms.is_finite() && (0.0..=1000.0).contains(&s.hold_rest_ms)) {
+            anyhow::bail!(
+                "--hold-rest-ms must be from 0 to 1000 ms, got {}",
+                s.hold_rest_ms
+            );
+        }
         let controller = Controller::from_name(&s.controller).expect("validated by clap");
         if s.recording.is_some() && !matches!(controller, Controller::Hybrid(..)) {
             anyhow::bail!(
@@ -174,6 +213,7 @@ impl Job {
             quiet: s.quiet,
             recording: s.recording.clone(),
             max_deviation_mm: s.max_deviation,
+            hold_rest_s: s.hold_rest_ms * 1e-3,
         })
     }
 }
@@ -251,6 +291,7 @@ pub fn shape_file(
                 tolerance_mm: job.tolerance_mm,
                 sim,
                 max_deviation_mm: job.max_deviation_mm,
+                hold_rest_s: job.hold_rest_s,
             };
             let mut map_w = std::io::BufWriter::new(map);
             let stats = shape_reader_with(
@@ -339,7 +380,8 @@ pub fn shape_file(
                 BufReader::with_capacity(1 << 20, open_input(&shaped_path)?),
                 BufReader::new(&mut map),
                 &job.model,
-                &firmware_profile(&job.model),
+                &job.model,
+                Law::firmware(&job.model, HostTiming::Batch),
                 &job.plant,
                 sim,
                 expected,
@@ -350,6 +392,39 @@ pub fn shape_file(
         if compare {
             rows = compare_rows(job, input)?;
         }
+        let law = Law::firmware(&job.model, HostTiming::Batch);
+        let (fw_original, _) = crate::plan::plan_items_with(
+            BufReader::with_capacity(1 << 20, open_input(input)?),
+            &job.model,
+            law,
+            Discard,
+        )
+        .map_err(|e| plan_error(input, e))?;
+        let unshaped = job.controller == Controller::None;
+        let (command_s, shaped_s, shaped_host) = if unshaped {
+            // The file written is the input itself.
+            (
+                original.duration_s,
+                fw_original.duration_s,
+                fw_original.firmware_host,
+            )
+        } else {
+            (
+                stats.segment_time_s,
+                shaped.duration_s,
+                shaped.firmware_host,
+            )
+        };
+        let firmware = FirmwareTiming {
+            law: law.name(),
+            original_s: fw_original.duration_s,
+            shaped_s,
+            command_s,
+            shaped_vs_command_pct: 100.0 * (shaped_s / command_s.max(1e-9) - 1.0),
+            shaped_vs_original_pct: 100.0 * (shaped_s / fw_original.duration_s.max(1e-9) - 1.0),
+            original_host: fw_original.firmware_host,
+            shaped_host,
+        };
         Some(ShapeReport {
             controller: if stats.fallback_from.is_some() {
                 "fbs".into()
@@ -365,6 +440,7 @@ pub fn shape_file(
             original,
             shaped,
             segments: stats.clone(),
+            firmware,
             compare: rows,
             settings: ReportSettings {
                 profile: job.model.name.clone(),
@@ -389,6 +465,14 @@ pub fn shape_file(
     Ok((stats, report))
 }
 
+/// An item sink that keeps nothing (the plan summary is what is wanted).
+struct Discard;
+impl crate::plan::ItemSink for Discard {
+    fn item(&mut self, _: &crate::plan::PlanItem) -> Result<(), crate::plan::PlanError> {
+        Ok(())
+    }
+}
+
 /// Every other controller on the same file, shaped to a scratch file and simulated.
 fn compare_rows(job: &Job, input: &Path) -> anyhow::Result<Vec<CompareRow>> {
     let names: Vec<&str> = ["none", "zv", "mzv", "ei", "fbs", "hybrid-paper", "hybrid"]
@@ -408,6 +492,7 @@ fn compare_rows(job: &Job, input: &Path) -> anyhow::Result<Vec<CompareRow>> {
                 quiet: true,
                 recording: None,
                 max_deviation_mm: job.max_deviation_mm,
+                hold_rest_s: job.hold_rest_s,
             };
             let dest = dir.path().join(format!("{name}.gcode"));
             let (_, r) = shape_file(&other, input, &dest, true, false)?;

@@ -139,6 +139,7 @@ pub struct Interpreter {
     /// The limits the firmware has in force (set by the file, not capped).
     fw: FirmwareLimits,
     arcs: Segmentation,
+    range_check: bool,
 }
 
 /// Builds the error for a syntax problem of a line.
@@ -195,7 +196,14 @@ impl Interpreter {
             chords: Vec::new(),
             fw: FirmwareLimits::from_profile(profile),
             arcs: Segmentation::Tolerance(profile.planner.arc_tolerance_mm),
+            range_check: true,
         }
+    }
+
+    /// Whether moves outside the profile's travel range are refused (default: yes). A
+    /// checker that reports them itself turns it off.
+    pub fn set_range_check(&mut self, on: bool) {
+        self.range_check = on;
     }
 
     /// Cuts arcs as the firmware does (fixed-length chords) instead of within the
@@ -369,6 +377,9 @@ impl Interpreter {
         default_column: u32,
         target: &[f64; 4],
     ) -> Result<(), PlanError> {
+        if !self.range_check {
+            return Ok(());
+        }
         for (i, letter) in [(X, b'X'), (Y, b'Y'), (Z, b'Z')] {
             let l = &self.axis[i];
             if l.in_range(target[i], RANGE_SLACK_MM) {

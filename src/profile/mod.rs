@@ -270,6 +270,12 @@ pub struct FirmwareSettings {
     /// Length of the chords the firmware cuts `G2`/`G3` into (mm; Klipper's `[gcode_arcs]
     /// resolution`, Marlin's `MM_PER_ARC_SEGMENT`; default 1).
     pub arc_resolution_mm: f64,
+    /// Most bytes of G-code per second of print time the firmware's host takes in without
+    /// stopping to wait (default 6144: Klipper's batch-mode host needs about 0.4 s of motion
+    /// in every 4096-byte read; a 115200-baud serial link carries about 11 kB/s).
+    pub max_bytes_per_s: f64,
+    /// Bytes the shaped stream may run ahead of that rate in a burst (default 1024).
+    pub burst_bytes: f64,
 }
 
 /// The x/y limits a shaped file sets in the firmware.
@@ -596,6 +602,8 @@ fn firmware_defaults() -> FirmwareSettings {
         minimum_cruise_ratio: 0.5,
         block_buffer_size: 16,
         arc_resolution_mm: 1.0,
+        max_bytes_per_s: 6144.0,
+        burst_bytes: 1024.0,
     }
 }
 
@@ -689,6 +697,8 @@ fn firmware(node: &Node) -> Result<FirmwareSettings, PathError> {
         minimum_cruise_ratio,
         block_buffer_size,
         arc_resolution_mm: opt("arc_resolution_mm")?.unwrap_or(d.arc_resolution_mm),
+        max_bytes_per_s: opt("max_bytes_per_s")?.unwrap_or(d.max_bytes_per_s),
+        burst_bytes: opt("burst_bytes")?.unwrap_or(d.burst_bytes),
     })
 }
 

@@ -19,8 +19,10 @@ use serde::Serialize;
 
 use crate::gcode::{lex_line, LineReader, Statement};
 use crate::model::{ModelError, SimOptions, VirtualPrinter};
+use crate::plan::firmware::HostStats;
 use crate::plan::{
-    Interpreter, ItemSink, Lookahead, PlanError, PlanItem, Sample, SampleSink, Sampler, StopReason,
+    Interpreter, ItemSink, Law, PlanError, PlanItem, Planner, Sample, SampleSink, Sampler,
+    StopReason,
 };
 use crate::profile::Profile;
 use crate::shape::TimeMapRecord;
@@ -90,6 +92,12 @@ pub struct RunReport {
     pub worst: Vec<WorstPlace>,
     /// Samples compared.
     pub samples: u64,
+    /// The motion law the file was planned with (`scurve`, `klipper`, `klipper-batch`,
+    /// `marlin`).
+    pub motion_law: &'static str,
+    /// What Klipper's host did feeding this file (batch timing), when planned so.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub firmware_host: Option<HostStats>,
     /// Data for plots (not in the JSON).
     #[serde(skip)]
     pub plots: PlotData,
@@ -344,10 +352,13 @@ impl Gather {
         self.plot_sample(r, e, p);
     }
 
-    fn finish(mut self, names: &[String], duration_s: f64) -> RunReport {
+    fn finish(mut self, names: &[String], planned: &Planned, law: Law) -> RunReport {
         self.close_layer();
+        let duration_s = planned.duration_s;
         RunReport {
             duration_s,
+            motion_law: law.name(),
+            firmware_host: planned.host,
             axes: AxesErrors {
                 x: self.x.stats(),
                 y: self.y.stats(),
@@ -474,26 +485,38 @@ impl SampleSink for Buf {
     }
 }
 
-/// Plans `input` and calls `each` for every planned item with the samples it produced
-/// (annotated with feature and layer) — the streaming core of both runs.
+/// What planning a stream gave besides its samples.
+struct Planned {
+    duration_s: f64,
+    names: Vec<String>,
+    host: Option<HostStats>,
+}
+
+/// Plans `input` with a motion law and calls `each` for every planned item with the
+/// samples it produced (annotated with feature and layer) — the streaming core of both runs.
 fn plan_stream<R: BufRead>(
     input: R,
     profile: &Profile,
+    law: Law,
     mut each: impl FnMut(&PlanItem, &[Sample], &mut Annotations) -> Result<(), PlanError>,
-) -> Result<(f64, Vec<String>), PlanError> {
+) -> Result<Planned, PlanError> {
     let mut interp = Interpreter::new(profile);
+    if law != Law::SCurve {
+        interp.firmware_arcs(profile.firmware.arc_resolution_mm);
+    }
     let mut sampler = Sampler::new(
         profile.sample_time_s,
         interp.machine_position(),
         Buf(Vec::new()),
     );
-    let mut la = Lookahead::new(Collect(Vec::new()));
+    let mut la = Planner::new(law, profile, Collect(Vec::new()));
     let mut reader = LineReader::new(input);
     let mut st = Statement::default();
     let mut ann = Annotations::new();
     let mut last = 0;
+    let mut read = 0u64;
     let mut drain =
-        |la: &mut Lookahead<Collect>, sampler: &mut Sampler<Buf>, ann: &mut Annotations| {
+        |la: &mut Planner<Collect>, sampler: &mut Sampler<Buf>, ann: &mut Annotations| {
             for item in std::mem::take(&mut la.sink_mut().0) {
                 sampler.item(&item)?;
                 let samples = std::mem::take(&mut sampler.sink_mut().0);
@@ -501,8 +524,10 @@ fn plan_stream<R: BufRead>(
             }
             Ok::<(), PlanError>(())
         };
-    while let Some((line_no, bytes, _)) = reader.next_line()? {
+    while let Some((line_no, bytes, ending)) = reader.next_line()? {
         last = line_no;
+        read += (bytes.len() + ending.as_bytes().len()) as u64;
+        la.bytes_read(read)?;
         lex_line(bytes, &mut st).map_err(|e| crate::plan::syntax_error(line_no, bytes, &e))?;
         ann.observe(line_no, bytes, &st);
         interp.interpret(line_no, bytes, &st, &mut |b| la.push(b))?;
@@ -512,6 +537,7 @@ fn plan_stream<R: BufRead>(
     la.stop(last, StopReason::EndOfFile)?;
     drain(&mut la, &mut sampler, &mut ann)?;
     let duration = la.clock_s();
+    let host = la.host_stats();
     let (Buf(rest), _) = sampler.finish()?;
     let end = PlanItem::Stop {
         t_s: duration,
@@ -519,7 +545,11 @@ fn plan_stream<R: BufRead>(
         reason: StopReason::EndOfFile,
     };
     each(&end, &rest, &mut ann)?;
-    Ok((duration, ann.names))
+    Ok(Planned {
+        duration_s: duration,
+        names: ann.names,
+        host,
+    })
 }
 
 /// Annotates samples with the feature and layer in force at their line.
@@ -576,7 +606,8 @@ fn original_run<R: BufRead>(
     let mut cur = (0u16, 0u32);
     let mut last_e = f64::NEG_INFINITY;
     let mut batch = Vec::new();
-    let (duration, names) = plan_stream(input, profile, |_, samples, ann| {
+    let law = Law::of_profile(profile);
+    let planned = plan_stream(input, profile, law, |_, samples, ann| {
         annotate(samples, ann, &mut cur, &mut last_e, &mut batch);
         for r in &batch {
             let y = if started {
@@ -596,7 +627,10 @@ fn original_run<R: BufRead>(
         batch.clear();
         Ok(())
     })?;
-    Ok((g.finish(&names, duration), names))
+    Ok((
+        g.finish(&planned.names, &planned, law),
+        planned.names.clone(),
+    ))
 }
 
 /// The intended path, read from the original's stream, at any original time.
@@ -637,8 +671,9 @@ impl ReferenceWindow {
     }
 }
 
-/// Both runs: the original and the shaped file (with its time map), through the same
-/// virtual printer. `open_original` is called once, in the reference thread.
+/// Both runs: the original (planned with the profile's motion law) and the shaped file
+/// (with its time map, planned with `shaped_law` — the firmware's own, as the printer runs
+/// it), through the same virtual printer.
 #[allow(clippy::too_many_arguments)]
 pub fn simulate_pair<R1, R2, M>(
     original: R1,
@@ -646,6 +681,7 @@ pub fn simulate_pair<R1, R2, M>(
     mut time_map: M,
     profile: &Profile,
     shaped_profile: &Profile,
+    shaped_law: Law,
     plant: &Profile,
     sim: SimOptions,
     expected_samples: u64,
@@ -674,7 +710,7 @@ where
             let mut rec = TimeMapRecord::read(&mut time_map)?;
             // Mapping state: original time at the shaped time `anchor_shaped`.
             let (mut anchor_shaped, mut anchor_orig) = (0.0f64, 0.0f64);
-            let (duration, _) = plan_stream(shaped, shaped_profile, |item, samples, _| {
+            let planned = plan_stream(shaped, shaped_profile, shaped_law, |item, samples, _| {
                 // The span this item stands for on the original timeline.
                 let mut span: Option<(f64, f64, f64, f64)> = None;
                 if let PlanItem::Move(pm) = item {
@@ -686,6 +722,16 @@ where
                         span = Some((t0, t1, r.t_a_s, r.t_b_s));
                     }
                 }
+                // A firmware stall (a dwell the file does not have: line 0) is time at
+                // rest that stands for no original time.
+                let stall = match item {
+                    PlanItem::Dwell {
+                        t_s,
+                        duration_s,
+                        line: 0,
+                    } => Some(t_s + duration_s),
+                    _ => None,
+                };
                 for s in samples {
                     let t_orig = match span {
                         Some((t0, t1, a, b)) if s.t_s >= t0 => {
@@ -696,6 +742,7 @@ where
                             };
                             a + (b - a) * f
                         }
+                        _ if stall.is_some() => anchor_orig,
                         _ => anchor_orig + (s.t_s - anchor_shaped),
                     };
                     let y = if started {
@@ -716,6 +763,9 @@ where
                     anchor_shaped = t1;
                     anchor_orig = b;
                 }
+                if let Some(end) = stall {
+                    anchor_shaped = end;
+                }
                 Ok(())
             })
             .map_err(|e| match e {
@@ -724,11 +774,11 @@ where
             })?;
             // Drain the reference so the original's thread can finish.
             while window.rx.recv().is_ok() {}
-            Ok::<_, ReportError>((g, duration))
+            Ok::<_, ReportError>((g, planned))
         })();
         let (original, names) = orig.join().expect("reference thread panicked")?;
-        let (g, duration) = shaped_result?;
-        Ok((original, g.finish(&names, duration)))
+        let (g, planned) = shaped_result?;
+        Ok((original, g.finish(&names, &planned, shaped_law)))
     })
 }
 
@@ -797,7 +847,7 @@ pub fn record_run<R: BufRead, W: std::io::Write>(
     let mut prev: Option<(f64, [f64; 2], [f64; 2])> = None;
     let mut line = Vec::with_capacity(128);
     let mut io_err = None;
-    plan_stream(input, profile, |_, samples, _| {
+    plan_stream(input, profile, Law::of_profile(profile), |_, samples, _| {
         for s in samples {
             let u = [s.pos[0], s.pos[1]];
             // The measured state at a sample comes with the step that leaves it: write

@@ -2,6 +2,13 @@
 //! segments with feedrates that reproduce their timing, merged while the merged segment
 //! stays within the tolerance of every point it replaces; coordinates in the file's own
 //! frame (units, `G90`/`G91`, `M82`/`M83`, `G92` offsets).
+//!
+//! The firmware must be able to take the stream in: a host that reads G-code slower than
+//! the printer runs it stops the machine to wait (Klipper's look-ahead "runout"; Marlin's
+//! planner buffer draining). A byte budget ([`ByteBudget`], a token bucket in bytes per
+//! second of print time with a burst allowance) bounds the file's byte rate everywhere:
+//! while the budget is low, segments are merged with a larger tolerance, and when it is
+//! spent a segment lasts until the budget has refilled for it.
 
 use std::io::{self, Write};
 
@@ -38,6 +45,78 @@ pub struct SegmentWriter {
     pub lines_out: u64,
     /// Per-second segment counts (segment start times binned by whole seconds of shaped time).
     pub rate: SegmentRate,
+    /// The byte budget, if any.
+    pub budget: Option<ByteBudget>,
+    /// Largest tolerance the budget made a segment use (mm).
+    pub max_tolerance_used_mm: f64,
+    /// Segments merged beyond the tolerance because the budget was spent.
+    pub budget_stretched: u64,
+    /// Stand-still time at the ends of written stretches, not written (s).
+    pub still_dropped_s: f64,
+}
+
+/// A token bucket of output bytes: `rate_b_s` bytes per second of print time, at most
+/// `burst_bytes` saved up. Every line written spends its bytes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ByteBudget {
+    /// Bytes per second of print time.
+    pub rate_b_s: f64,
+    /// Capacity (bytes).
+    pub burst_bytes: f64,
+    /// Bytes available now (negative: owed).
+    pub tokens: f64,
+}
+
+/// What [`SegmentWriter::segment`] did.
+enum Wrote {
+    /// A line.
+    Line,
+    /// Nothing moved: the time is carried to the next segment.
+    Carried,
+}
+
+/// Longest stand-still carried into the next segment instead of a dwell (s).
+const MAX_CARRIED_STILL_S: f64 = 0.05;
+
+/// Bytes a shaped segment line takes, about (for planning its duration).
+const SEGMENT_BYTES: f64 = 34.0;
+/// Largest factor by which a low budget widens the tolerance.
+const MAX_TOLERANCE_SCALE: f64 = 64.0;
+
+impl ByteBudget {
+    /// A full bucket.
+    pub fn new(rate_b_s: f64, burst_bytes: f64) -> ByteBudget {
+        ByteBudget {
+            rate_b_s,
+            burst_bytes,
+            tokens: burst_bytes,
+        }
+    }
+
+    fn elapse(&mut self, dt_s: f64) {
+        self.tokens = (self.tokens + dt_s.max(0.0) * self.rate_b_s).min(self.burst_bytes);
+    }
+
+    fn spend(&mut self, bytes: usize) {
+        // A long verbatim block (comments) is forgiven beyond half a burst of debt.
+        self.tokens = (self.tokens - bytes as f64).max(-0.5 * self.burst_bytes);
+    }
+
+    /// Tolerance multiplier for the budget left: 1 above half full, doubling for every
+    /// tenth of the bucket below that.
+    fn tolerance_scale(&self) -> f64 {
+        let f = self.tokens / self.burst_bytes;
+        if f >= 0.5 {
+            1.0
+        } else {
+            2f64.powf((0.5 - f) * 10.0).min(MAX_TOLERANCE_SCALE)
+        }
+    }
+
+    /// Shortest duration the next segment may have so the budget is not overdrawn (s).
+    fn min_duration_s(&self) -> f64 {
+        ((SEGMENT_BYTES - self.tokens) / self.rate_b_s).max(0.0)
+    }
 }
 
 /// Segments per second of print time.
@@ -61,14 +140,16 @@ impl SegmentRate {
     }
 }
 
-/// Slowest feedrate written (mm/min): 1 mm/s. Lower floors were tried (0.01 mm/s): tiny
-/// x/y creeps riding on retracts and at the ends of settling tails then planned as
-/// multi-second moves; the cost of this floor is that segments slower than 1 mm/s (slow
-/// corners of very slow prints) run faster than shaped — they are counted.
-const MIN_FEED_MM_MIN: f64 = 60.0;
+/// Slowest feedrate written (mm/min): a feed must be positive for the firmware. Slow
+/// segments keep their exact feed (a settling creep of 0.2 µm over 1 s runs at
+/// 0.012 mm/min), so their duration is exact; nothing slower than this is written.
+const MIN_FEED_MM_MIN: f64 = 1e-4;
+/// Significant digits of a written feedrate (relative error 5·10⁻⁵ at most).
+const FEED_DIGITS: i32 = 5;
 
-/// Decimal places of emitted values.
-const XYZ_DECIMALS: usize = 4;
+/// Decimal places of emitted values: 1 µm in x/y/z (the segments are within a tolerance
+/// of several µm anyway), 10⁻⁵ mm of filament.
+const XYZ_DECIMALS: usize = 3;
 const E_DECIMALS: usize = 5;
 
 fn round(v: f64, decimals: usize) -> f64 {
@@ -90,6 +171,30 @@ impl SegmentWriter {
             max_feed_mm_min: 60.0 * max_velocity_mm_s,
             lines_out: 0,
             rate: SegmentRate::default(),
+            budget: None,
+            max_tolerance_used_mm: tolerance_mm,
+            budget_stretched: 0,
+            still_dropped_s: 0.0,
+        }
+    }
+
+    /// Limits the byte rate of what is written (see [`ByteBudget`]).
+    pub fn with_budget(mut self, budget: ByteBudget) -> SegmentWriter {
+        self.budget = Some(budget);
+        self
+    }
+
+    /// A line of `bytes` bytes (with its ending) was written by the caller.
+    pub fn spend(&mut self, bytes: usize) {
+        if let Some(b) = &mut self.budget {
+            b.spend(bytes);
+        }
+    }
+
+    /// Print time passed outside segments (a line run as written).
+    pub fn elapse(&mut self, dt_s: f64) {
+        if let Some(b) = &mut self.budget {
+            b.elapse(dt_s);
         }
     }
 
@@ -129,7 +234,13 @@ impl SegmentWriter {
             // doubling steps, then bisection — O(n log n) checks instead of O(n²).
             const MAX_MERGE: usize = 1000;
             let last = (points.len() - 1).min(i + MAX_MERGE - 1);
-            let ok = |j: usize| fits(&anchor, &points[i..=j], self.tolerance_mm);
+            let (scale, min_dur) = match &self.budget {
+                Some(b) => (b.tolerance_scale(), b.min_duration_s()),
+                None => (1.0, 0.0),
+            };
+            let tol = self.tolerance_mm * scale;
+            self.max_tolerance_used_mm = self.max_tolerance_used_mm.max(tol);
+            let ok = |j: usize| fits(&anchor, &points[i..=j], tol);
             let (mut good, mut step) = (i, 1);
             let mut bad = None;
             while good < last {
@@ -153,19 +264,34 @@ impl SegmentWriter {
                     }
                 }
             }
-            let j = good;
-            let end = points[j];
-            if self.segment(out, &anchor, &end, frame, shaped_clock_s)? {
-                spans.push((anchor.t_s, end.t_s));
+            let mut j = good;
+            if points[j].t_s - anchor.t_s < min_dur && j < points.len() - 1 {
+                // The budget is spent: this segment lasts until it has refilled.
+                while j < points.len() - 1 && points[j].t_s - anchor.t_s < min_dur {
+                    j += 1;
+                }
+                self.budget_stretched += 1;
             }
-            anchor = end;
+            let end = points[j];
+            match self.segment(out, &anchor, &end, frame, shaped_clock_s)? {
+                Wrote::Line => {
+                    spans.push((anchor.t_s, end.t_s));
+                    anchor = end;
+                }
+                // Standing still: the time goes to the next segment (a dwell would make
+                // Klipper flush its look-ahead and stop the machine).
+                Wrote::Carried => anchor.pos = end.pos,
+            }
             i = j + 1;
+        }
+        if points.last().is_some_and(|p| p.t_s > anchor.t_s) {
+            // Still time at the very end with nothing to carry it: not written.
+            self.still_dropped_s += points[points.len() - 1].t_s - anchor.t_s;
         }
         Ok(())
     }
 
-    /// Writes one `G1` from `a` to `b` (their time difference is its duration); whether
-    /// a line was written.
+    /// Writes one `G1` from `a` to `b` (their time difference is its duration).
     fn segment<W: Write>(
         &mut self,
         out: &mut W,
@@ -173,7 +299,7 @@ impl SegmentWriter {
         b: &Point,
         frame: &CoordFrame,
         shaped_clock_s: &mut f64,
-    ) -> io::Result<bool> {
+    ) -> io::Result<Wrote> {
         let dt = b.t_s - a.t_s;
         let unit = if frame.inches { 25.4 } else { 1.0 };
         let file: [f64; 4] = std::array::from_fn(|i| (b.pos[i] - frame.offset_mm[i]) / unit);
@@ -200,19 +326,22 @@ impl SegmentWriter {
         let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
         let mut line = String::with_capacity(64);
         if len == 0.0 && de == 0.0 {
-            // Nothing moves: keep the time as a dwell when it is long enough to matter.
-            if dt >= 0.0005 {
-                line.push_str(&format!("G4 P{}", (dt * 1000.0).round() as u64));
-                *shaped_clock_s += dt;
-                writeln!(out, "{line}")?;
-                self.lines_out += 1;
-                self.last = b.pos;
-                self.e_file_exact = file[3];
-                return Ok(true);
-            }
             self.last = b.pos;
             self.e_file_exact = file[3];
-            return Ok(false);
+            if dt <= MAX_CARRIED_STILL_S {
+                // Nothing moves: the next segment takes this time.
+                return Ok(Wrote::Carried);
+            }
+            // A long stand-still: a dwell (which makes the firmware come to rest).
+            line.push_str(&format!("G4 P{}", (dt * 1000.0).round() as u64));
+            *shaped_clock_s += dt;
+            writeln!(out, "{line}")?;
+            self.lines_out += 1;
+            if let Some(b) = &mut self.budget {
+                b.elapse(dt);
+                b.spend(line.len() + 1);
+            }
+            return Ok(Wrote::Line);
         }
         line.push_str("G1");
         let abs = frame.absolute_xyz;
@@ -241,13 +370,13 @@ impl SegmentWriter {
         let raw = dist / dt.max(1e-9) * 60.0 / frame.feed_multiplier.max(1e-9);
         let unit = if frame.inches { 25.4 } else { 1.0 };
         let (lo, hi) = (MIN_FEED_MM_MIN / unit, self.max_feed_mm_min / unit);
-        if raw < lo || raw > hi {
+        if raw > hi {
             self.clamped += 1;
         }
-        let feed = round(raw.clamp(lo, hi), 3);
+        let (feed, decimals) = feed_digits(raw.clamp(lo, hi));
         if self.feed_file_per_min != Some(feed) {
             line.push_str(" F");
-            push_num(&mut line, feed, 3);
+            push_num(&mut line, feed, decimals);
             self.feed_file_per_min = Some(feed);
         }
         writeln!(out, "{line}")?;
@@ -255,10 +384,14 @@ impl SegmentWriter {
         self.segments += 1;
         self.rate.add(*shaped_clock_s);
         *shaped_clock_s += dt;
+        if let Some(b) = &mut self.budget {
+            b.elapse(dt);
+            b.spend(line.len() + 1);
+        }
         self.last_file = [fx[0], fx[1], fx[2], round(file[3], E_DECIMALS)];
         self.e_file_exact = file[3];
         self.last = b.pos;
-        Ok(true)
+        Ok(Wrote::Line)
     }
 }
 
@@ -283,8 +416,16 @@ fn fits(anchor: &Point, pts: &[Point], tol: f64) -> bool {
     })
 }
 
-/// Appends `v` with at most `decimals` places, no trailing zeros, no `-0` (the fast path
-/// of [`fmt`], for the millions of segment coordinates).
+/// A feedrate rounded to [`FEED_DIGITS`] significant digits, and its decimal places.
+fn feed_digits(f: f64) -> (f64, usize) {
+    let mag = f.abs().max(1e-12).log10().floor() as i32;
+    let decimals = (FEED_DIGITS - 1 - mag).clamp(0, 9) as usize;
+    (round(f, decimals), decimals)
+}
+
+/// Appends `v` with at most `decimals` places, no trailing zeros, no `-0`, no leading zero
+/// before the point (`.5`, `-.5`: what slicers write and firmware reads) — the fast path of
+/// [`fmt`], for the millions of segment coordinates.
 pub fn push_num(line: &mut String, v: f64, decimals: usize) {
     let mut buf = Vec::with_capacity(24);
     crate::report::push_fixed(&mut buf, v, decimals as u32);
@@ -299,7 +440,16 @@ pub fn push_num(line: &mut String, v: f64, decimals: usize) {
     if buf == b"-0" {
         buf = b"0".to_vec();
     }
-    line.push_str(std::str::from_utf8(&buf).expect("ASCII digits"));
+    let s = std::str::from_utf8(&buf).expect("ASCII digits");
+    if let Some(rest) = s.strip_prefix("0.") {
+        line.push('.');
+        line.push_str(rest);
+    } else if let Some(rest) = s.strip_prefix("-0.") {
+        line.push_str("-.");
+        line.push_str(rest);
+    } else {
+        line.push_str(s);
+    }
 }
 
 /// A number with at most `decimals` places, no trailing zeros, no `-0`.
@@ -347,7 +497,7 @@ mod tests {
         w.write_points(&mut out, 0.0, &pts, &frame(), &mut spans, &mut clock)
             .unwrap();
         let text = String::from_utf8(out).unwrap();
-        assert_eq!(text, "G1 X5 Y0 E0.2 F3000\n");
+        assert_eq!(text, "G1 X5 Y0 E.2 F3000\n");
         assert_eq!(spans, vec![(0.0, 0.1)]);
     }
 

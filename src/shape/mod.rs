@@ -1,7 +1,7 @@
 //! The main job: shape a G-code file's x/y motion and write it back.
 //!
 //! ```text
-//! lines ─► Interpreter ─► Lookahead ─► Sampler ─► StreamShaper (x, y) ─► commands
+//! lines ─► Interpreter ─► Planner ─► Sampler ─► StreamShaper (x, y) ─► commands
 //!   │                                                                      │
 //!   └──────────── pending lines (in order) ──────► emission ◄──────────────┘
 //! ```
@@ -25,8 +25,8 @@ use crate::control::track::{Controller, TrackError};
 use crate::gcode::{lex_line, write_line, LineEnding, LineReader, Statement};
 use crate::model::SimOptions;
 use crate::plan::{
-    Block, CoordFrame, Interpreter, ItemSink, Lookahead, MoveKind, PlanError, PlanItem,
-    PlannedMove, Sample, SampleSink, Sampler, StopReason,
+    Block, CoordFrame, Interpreter, ItemSink, Law, MoveKind, PlanError, PlanItem, PlannedMove,
+    Planner, Sample, SampleSink, Sampler, StopReason,
 };
 use crate::profile::{Flavor, Profile, ShapedLimits};
 use emit::{fmt, Point, SegmentWriter};
@@ -43,7 +43,21 @@ pub struct ShapeOptions {
     /// Largest distance the shaped command may be from the planned path (mm): a safety
     /// limit against a controller that has gone unstable.
     pub max_deviation_mm: f64,
+    /// Rest the x/y command keeps around each extruder-only move (s, at most the move's
+    /// own duration): the command settles and starts the next move in it, and holds still
+    /// at its quietest instant while the extruder moves. The rest is extra print time.
+    pub hold_rest_s: f64,
 }
+
+/// A tail sample this close to the tail's final value counts as settled (mm): half the
+/// 1 µm resolution of written coordinates.
+const TAIL_STILL_MM: f64 = 0.0005;
+
+/// Most points gathered before a run of motion lines is written out.
+const MAX_RUN_POINTS: usize = 4096;
+
+/// Default [`ShapeOptions::hold_rest_s`] (s).
+pub const DEFAULT_HOLD_REST_S: f64 = 0.02;
 
 /// What a shaping run did.
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
@@ -66,6 +80,13 @@ pub struct ShapeStats {
     pub segment_time_s: f64,
     /// Chunks (motion between sync points).
     pub chunks: u64,
+    /// Extruder-only moves (retractions, unretractions, primes) written as the slicer wrote
+    /// them while the x/y command held still, and their total time (s).
+    pub holds: u64,
+    /// s.
+    pub hold_time_s: f64,
+    /// x/y rest kept around the holds (s): print time the shaped file adds.
+    pub hold_rest_s: f64,
     /// Settling tails written before sync points, and their total time (s).
     pub tails: u64,
     /// s.
@@ -74,6 +95,14 @@ pub struct ShapeStats {
     pub original_duration_s: f64,
     /// The firmware's segment limit (from the profile).
     pub max_segments_per_s: f64,
+    /// Largest tolerance the byte budget made a segment use (mm), and the segments that had
+    /// to last longer than the tolerance allowed because the budget was spent.
+    pub max_tolerance_used_mm: f64,
+    /// See `max_tolerance_used_mm`.
+    pub budget_stretched_segments: u64,
+    /// Stand-still time at the end of a written stretch (the command at rest with no
+    /// segment after it to carry the time; a dwell would make Klipper flush), left out (s).
+    pub still_dropped_s: f64,
     /// Largest distance between the shaped command and the planned path (mm), and where.
     pub max_command_deviation_mm: f64,
     /// 1-based input line of `max_command_deviation_mm`.
@@ -224,7 +253,11 @@ fn is_limit_command(bytes: &[u8], st: &Statement) -> bool {
 
 enum LineKind {
     /// Written as read.
-    Text { limit: bool, has_f: bool },
+    Text {
+        limit: bool,
+        has_f: bool,
+        homing: bool,
+    },
     /// Produced `n` moves.
     Motion { n: usize, has_f: bool },
     /// A settling tail of chunk `chunk` (not an input line).
@@ -243,6 +276,34 @@ struct PendingLine {
 struct MoveEntry {
     pm: PlannedMove,
     chunk: u64,
+    /// Extruder-only time before this move (s): the x/y command runs on the original
+    /// timeline minus it (extruder-only moves are holds of the x/y command).
+    shift_s: f64,
+    /// An extruder-only move (retraction, unretraction, prime): written as the slicer
+    /// wrote it while x/y hold still.
+    hold: bool,
+    /// For a hold: the rest kept on the x/y clock around it (s).
+    rest_s: f64,
+}
+
+impl MoveEntry {
+    /// The time on the x/y command's clock at which this move's x/y motion is complete.
+    fn xy_end_s(&self) -> f64 {
+        if self.hold {
+            self.pm.t_start_s - self.shift_s + self.rest_s
+        } else {
+            self.pm.t_start_s + self.pm.curve.duration_s - self.shift_s
+        }
+    }
+}
+
+/// Whether a planned move is a hold of the x/y command: no x/y motion, extrusion (a
+/// retraction, unretraction or prime, with or without z). Firmware runs such a move at the
+/// extruder's own limits; merged with x/y settling it would become a move with a huge
+/// extrusion ratio (refused by Klipper) or be stretched.
+fn is_hold(mv: &crate::plan::Move) -> bool {
+    let d = mv.delta();
+    d[0] == 0.0 && d[1] == 0.0 && d[3] != 0.0
 }
 
 /// Commands of one chunk.
@@ -260,6 +321,8 @@ struct Chunk {
     end_index: u64,
     /// z and e at the chunk end, for the tail.
     ze_end: [f64; 2],
+    /// Extruder-only time held before the chunk's end (s): original = x/y clock + this.
+    shift_s: f64,
 }
 
 #[derive(Default)]
@@ -301,6 +364,15 @@ struct Engine<'w, W: Write, M: Write> {
     last_ze: [f64; 2],
     /// x/y where the motion so far ends (the last move's exact end).
     rest_xy: [f64; 2],
+    /// Extruder-only time so far (s): the x/y command's clock is the original's minus it.
+    hold_s: f64,
+    hold_rest_s: f64,
+    /// Points of consecutive motion lines not yet written, from `run_t0` (s), in the frame
+    /// `run_frame` (the frame after the run: `run_frame_after`).
+    run: Vec<Point>,
+    run_t0: f64,
+    run_frame: CoordFrame,
+    run_frame_after: CoordFrame,
     stats: ShapeStats,
     cmd_buf: Vec<[f64; 2]>,
     spans: Vec<(f64, f64)>,
@@ -360,7 +432,11 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
         sample_index: 0,
         sampler: Sampler::new(ts, start, Samples::default()),
         shaper,
-        writer: SegmentWriter::new(start, opts.tolerance_mm, shaped_limits(model).velocity_mm_s),
+        writer: SegmentWriter::new(start, opts.tolerance_mm, shaped_limits(model).velocity_mm_s)
+            .with_budget(emit::ByteBudget::new(
+                model.firmware.max_bytes_per_s,
+                model.firmware.burst_bytes,
+            )),
         out,
         map,
         shaped_clock_s: 0.0,
@@ -369,6 +445,12 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
         limits: limit_lines(model),
         last_ze: [start[2], start[3]],
         rest_xy: [start[0], start[1]],
+        hold_s: 0.0,
+        hold_rest_s: opts.hold_rest_s.max(0.0),
+        run: Vec::new(),
+        run_t0: 0.0,
+        run_frame: interp.frame(),
+        run_frame_after: interp.frame(),
         stats: ShapeStats {
             max_segments_per_s: model.firmware.max_segments_per_s,
             training,
@@ -377,7 +459,12 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
         cmd_buf: Vec::new(),
         spans: Vec::new(),
     };
-    let mut la = Lookahead::new(Items::default());
+    // The reference: the profile's motion law (the firmware's own, where it says so).
+    let law = Law::of_profile(model);
+    if law != Law::SCurve {
+        interp.firmware_arcs(model.firmware.arc_resolution_mm);
+    }
+    let mut la = Planner::new(law, model, Items::default());
     let mut reader = LineReader::new(input);
     let mut st = Statement::default();
     let mut n_lines = 0;
@@ -401,6 +488,7 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
             LineKind::Text {
                 limit: is_limit_command(bytes, &st),
                 has_f,
+                homing: homing > 0,
             }
         };
         // Homing moves are run by the firmware itself: their planned moves are skipped.
@@ -425,12 +513,16 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
     let items = std::mem::take(&mut la.sink_mut().0);
     e.items(items, 0)?;
     e.emit_ready()?;
+    e.flush_run()?;
     debug_assert!(e.pending.is_empty(), "every line written");
     progress(reader.bytes_read());
     e.stats.lines_in = n_lines;
     e.stats.lines_out = e.writer.lines_out;
     e.stats.segments = e.writer.segments;
     e.stats.clamped_segments = e.writer.clamped;
+    e.stats.max_tolerance_used_mm = e.writer.max_tolerance_used_mm;
+    e.stats.budget_stretched_segments = e.writer.budget_stretched;
+    e.stats.still_dropped_s = e.writer.still_dropped_s;
     e.stats.hybrid_fallbacks = e.shaper.hybrid_fallbacks();
     e.stats.peak_segments_per_s = e.writer.rate.peak_per_s;
     e.stats.segment_time_s = e.shaped_clock_s;
@@ -452,37 +544,84 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                 PlanItem::Move(pm) if pm.mv.kind == MoveKind::Homing => {
                     // The firmware homes by itself (between two sync points): the motion is
                     // not shaped, only the clock and the position move on.
-                    self.sampler.item(&item)?;
+                    self.sampler.item(&self.on_xy_clock(&item))?;
                     let n = self.sampler_samples().len();
                     self.sample_index += n as u64;
                     skip_moves = skip_moves.saturating_sub(1);
                     self.last_ze = [pm.mv.end[2], pm.mv.end[3]];
                     self.rest_xy = [pm.mv.end[0], pm.mv.end[1]];
                 }
+                PlanItem::Move(pm) if skip_moves == 0 && is_hold(&pm.mv) => {
+                    // An extruder-only move: the x/y command holds still while it runs, so
+                    // it takes no time on the x/y clock but the rest kept around it.
+                    let d = pm.curve.duration_s;
+                    let rest_s = d.min(self.hold_rest_s);
+                    self.moves.push_back(MoveEntry {
+                        pm: pm.clone(),
+                        chunk: self.chunk_id,
+                        shift_s: self.hold_s,
+                        hold: true,
+                        rest_s,
+                    });
+                    self.hold_s += d - rest_s;
+                    self.stats.holds += 1;
+                    self.stats.hold_time_s += d;
+                    self.stats.hold_rest_s += rest_s;
+                    self.last_ze = [pm.mv.end[2], pm.mv.end[3]];
+                }
                 PlanItem::Move(pm) => {
-                    self.sample(&item)?;
+                    self.sample(&self.on_xy_clock(&item))?;
                     if skip_moves > 0 {
                         skip_moves -= 1;
                     } else {
                         self.moves.push_back(MoveEntry {
                             pm: pm.clone(),
                             chunk: self.chunk_id,
+                            shift_s: self.hold_s,
+                            hold: false,
+                            rest_s: 0.0,
                         });
                     }
                     self.last_ze = [pm.mv.end[2], pm.mv.end[3]];
                     self.rest_xy = [pm.mv.end[0], pm.mv.end[1]];
                 }
                 PlanItem::Dwell { t_s, .. } => {
-                    self.end_chunk(*t_s);
-                    self.sample(&item)?;
+                    self.end_chunk(*t_s - self.hold_s);
+                    self.sample(&self.on_xy_clock(&item))?;
                 }
                 PlanItem::Stop { t_s, .. } => {
-                    self.sample(&item)?;
-                    self.end_chunk(*t_s);
+                    self.sample(&self.on_xy_clock(&item))?;
+                    self.end_chunk(*t_s - self.hold_s);
                 }
             }
         }
         Ok(())
+    }
+
+    /// The item on the x/y command's clock (extruder-only time taken out).
+    fn on_xy_clock(&self, item: &PlanItem) -> PlanItem {
+        let h = self.hold_s;
+        match item {
+            PlanItem::Move(pm) => {
+                let mut pm = pm.clone();
+                pm.t_start_s -= h;
+                PlanItem::Move(pm)
+            }
+            PlanItem::Dwell {
+                t_s,
+                duration_s,
+                line,
+            } => PlanItem::Dwell {
+                t_s: t_s - h,
+                duration_s: *duration_s,
+                line: *line,
+            },
+            PlanItem::Stop { t_s, line, reason } => PlanItem::Stop {
+                t_s: t_s - h,
+                line: *line,
+                reason: *reason,
+            },
+        }
     }
 
     fn current_chunk(&mut self) -> &mut Chunk {
@@ -497,6 +636,7 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                 t_end_s: 0.0,
                 end_index: 0,
                 ze_end: [0.0; 2],
+                shift_s: 0.0,
             });
         }
         self.chunks.back_mut().unwrap()
@@ -534,6 +674,7 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
             .finish_chunk_at(self.rest_xy, &mut cmds, &mut tail);
         let end_index = self.sample_index;
         let ze = self.last_ze;
+        let hold_s = self.hold_s;
         let id = self.chunk_id;
         let has = self.chunks.back().is_some_and(|c| c.id == id);
         if !has && cmds.is_empty() {
@@ -550,6 +691,7 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
         c.t_end_s = t_s;
         c.end_index = end_index;
         c.ze_end = ze;
+        c.shift_s = hold_s;
         let has_tail = !tail.is_empty();
         c.tail = tail;
         self.stats.chunks += 1;
@@ -622,6 +764,7 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
             for l in self.header.iter().chain(&self.limits) {
                 writeln!(self.out, "{l}")?;
                 self.writer.lines_out += 1;
+                self.writer.spend(l.len() + 1);
             }
         }
         Ok(())
@@ -640,23 +783,42 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
     /// Writes every pending line whose shaped motion is known, in order.
     fn emit_ready(&mut self) -> Result<(), ShapeError> {
         while let Some(front) = self.pending.front() {
+            if !matches!(front.kind, LineKind::Motion { .. }) {
+                self.flush_run()?;
+            }
+            let Some(front) = self.pending.front() else {
+                break;
+            };
             match front.kind {
-                LineKind::Text { limit, has_f } => {
+                LineKind::Text {
+                    limit,
+                    has_f,
+                    homing,
+                } => {
                     let p = self.pending.pop_front().unwrap();
                     write_line(self.out, &p.bytes, p.ending)?;
                     self.writer.lines_out += 1;
+                    self.writer.spend(p.bytes.len() + p.ending.as_bytes().len());
                     if limit && self.header_written {
                         // The shaped motion already obeys the file's limits; keep the
                         // firmware at the ones the segments need.
                         for l in &self.limits {
                             writeln!(self.out, "{l}")?;
                             self.writer.lines_out += 1;
+                            self.writer.spend(l.len() + 1);
                         }
                     }
                     if has_f {
                         self.writer.feed_file_per_min = None;
                     }
-                    self.writer.moved_to(p.pos_after, &p.frame_after);
+                    // A line without motion leaves the machine where the shaped command
+                    // put it (which may hold an offset from the path); homing moves it.
+                    let pos = if homing {
+                        p.pos_after
+                    } else {
+                        self.writer.position()
+                    };
+                    self.writer.moved_to(pos, &p.frame_after);
                 }
                 LineKind::Tail { chunk } => {
                     let p = self.pending.pop_front().unwrap();
@@ -667,8 +829,7 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                         return Ok(());
                     }
                     let last = &self.moves[n - 1];
-                    let t1 = last.pm.t_start_s + last.pm.curve.duration_s;
-                    if self.command(last.chunk, t1).is_none() {
+                    if self.command(last.chunk, last.xy_end_s()).is_none() {
                         return Ok(());
                     }
                     let p = self.pending.pop_front().unwrap();
@@ -684,7 +845,7 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
     /// Drops commands no longer needed once `entries` are written.
     fn trim(&mut self, entries: &[MoveEntry]) {
         let Some(last) = entries.last() else { return };
-        let t1 = last.pm.t_start_s + last.pm.curve.duration_s;
+        let t1 = last.xy_end_s();
         let keep_from = (t1 / self.ts).floor() as i64 - 1;
         while self
             .chunks
@@ -707,17 +868,31 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
         entries: &[MoveEntry],
         has_f: bool,
     ) -> Result<(), ShapeError> {
-        // Points of the shaped command over each move: every sample instant inside it and
-        // its end; x/y from the command, z/e from the original move at the same time.
+        let (t_a, t_b) = (
+            entries[0].pm.t_start_s,
+            entries
+                .last()
+                .map_or(0.0, |m| m.pm.t_start_s + m.pm.curve.duration_s),
+        );
+        if entries.len() == 1 && entries[0].hold {
+            // Retraction, unretraction, prime: the line as the slicer wrote it (its own
+            // speed, its own line), x/y holding still where the shaped command is, at the
+            // quietest instant of the rest kept around it.
+            return self.emit_hold_move(line, &entries[0], has_f);
+        }
+        // Points of the shaped command over each move: every sample instant of the x/y
+        // clock inside it and its end; x/y from the command, z/e from the original move at
+        // the same (original) time.
         let mut per_move: Vec<Vec<Point>> = Vec::with_capacity(entries.len());
         let mut at_rest = true;
         for m in entries {
+            let sh = m.shift_s;
             let (t0, t1) = (m.pm.t_start_s, m.pm.t_start_s + m.pm.curve.duration_s);
             let mut pts = Vec::new();
-            let mut k = (t0 / self.ts).floor() as i64 + 1;
             let mut worst = (0.0f64, 0u64);
+            let moves_xy = m.pm.mv.delta()[0] != 0.0 || m.pm.mv.delta()[1] != 0.0;
             let mut push = |t: f64, pts: &mut Vec<Point>| -> bool {
-                let Some(u) = self.command(m.chunk, t) else {
+                let Some(u) = self.command(m.chunk, t - sh) else {
                     return false;
                 };
                 let p = m.pm.position_at(t);
@@ -725,7 +900,6 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                 if d2 > worst.0 {
                     worst = (d2, m.pm.mv.line);
                 }
-                let moves_xy = m.pm.mv.delta()[0] != 0.0 || m.pm.mv.delta()[1] != 0.0;
                 if moves_xy || d2 > self.tolerance_mm * self.tolerance_mm {
                     at_rest = false;
                 }
@@ -738,10 +912,12 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
             // Sample instants closer than a tenth of Ts to either end would make
             // vanishingly short segments; the end points cover them.
             let margin = 0.1 * self.ts;
-            while (k as f64) * self.ts < t1 - margin {
-                let t = k as f64 * self.ts;
-                if t > t0 + margin {
-                    push(t, &mut pts);
+            let (x0, x1) = (t0 - sh, t1 - sh);
+            let mut k = (x0 / self.ts).floor() as i64 + 1;
+            while (k as f64) * self.ts < x1 - margin {
+                let tx = k as f64 * self.ts;
+                if tx > x0 + margin {
+                    push(tx + sh, &mut pts);
                 }
                 k += 1;
             }
@@ -758,12 +934,11 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                     limit_mm: self.max_deviation_mm,
                 });
             }
-            if m.pm.mv.delta()[0] == 0.0 && m.pm.mv.delta()[1] == 0.0 && pts.len() > 1 {
-                // A retract, unretract or z move while the command still settles: one
-                // segment, so the firmware runs it at the extruder's (or z's) own speed
-                // and acceleration as the original did, the x/y creep riding along.
-                // Split into many short segments, every junction would be limited by
-                // the extruder's corner velocity and the move would take many times longer.
+            if !moves_xy && pts.len() > 1 {
+                // A z move while the command still settles: one segment, so the firmware
+                // runs it at z's own speed and acceleration as the original did, the x/y
+                // creep riding along. Split into many short segments, every junction would
+                // be limited and the move would take many times longer.
                 pts.drain(..pts.len() - 1);
             }
             // The move's exact end for z and e (and x/y when the chunk ends at rest here).
@@ -773,61 +948,195 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
             }
             per_move.push(pts);
         }
-        let (t_a, t_b) = (
-            entries[0].pm.t_start_s,
-            entries
-                .last()
-                .map_or(0.0, |m| m.pm.t_start_s + m.pm.curve.duration_s),
-        );
         if at_rest {
             // No x/y motion in the original and none in the command: the line as it was.
-            if !has_f {
-                let want = round_feed(line.frame_before.feed_mm_s, &line.frame_before);
-                if self.writer.feed_file_per_min != Some(want) {
-                    writeln!(self.out, "G1 F{}", fmt(want, 3))?;
-                    self.writer.lines_out += 1;
-                }
-            }
-            write_line(self.out, &line.bytes, line.ending)?;
-            self.writer.lines_out += 1;
-            self.record(t_a, t_b)?;
-            self.writer.feed_file_per_min =
-                Some(round_feed(line.frame_after.feed_mm_s, &line.frame_after));
-            self.writer.moved_to(line.pos_after, &line.frame_after);
-            self.shaped_clock_s += t_b - t_a;
+            return self.emit_hold(line, has_f, t_a, t_b);
+        }
+        self.stats.lines_rewritten += 1;
+        // Consecutive motion lines form one run of points, merged into segments together
+        // (a segment may span several short original moves: the stream must stay within
+        // the firmware's byte budget where the slicer wrote many tiny moves).
+        if self.run.is_empty() {
+            self.run_t0 = entries[0].pm.t_start_s;
+            self.run_frame = line.frame_before;
+        }
+        for pts in per_move {
+            self.run.extend(pts);
+        }
+        self.run_frame_after = line.frame_after;
+        if self.run.len() >= MAX_RUN_POINTS {
+            self.flush_run()?;
+        }
+        Ok(())
+    }
+
+    /// Writes the pending run of motion points as merged segments.
+    fn flush_run(&mut self) -> Result<(), ShapeError> {
+        if self.run.is_empty() {
             return Ok(());
         }
         self.write_header()?;
-        self.stats.lines_rewritten += 1;
-        let frame = line.frame_before;
-        for (m, pts) in entries.iter().zip(&per_move) {
-            self.spans.clear();
-            let t0 = m.pm.t_start_s;
-            let mut spans = std::mem::take(&mut self.spans);
-            let first_out = self.writer.lines_out;
-            self.writer.write_points(
-                self.out,
-                t0,
-                pts,
-                &frame,
-                &mut spans,
-                &mut self.shaped_clock_s,
-            )?;
-            // One record per written line, in order.
-            debug_assert_eq!(spans.len() as u64, self.writer.lines_out - first_out);
-            for (i, (a, b)) in spans.iter().enumerate() {
-                TimeMapRecord {
-                    line_out: first_out + i as u64 + 1,
-                    t_a_s: *a,
-                    t_b_s: *b,
-                }
-                .write(self.map)?;
+        let run = std::mem::take(&mut self.run);
+        let mut spans = std::mem::take(&mut self.spans);
+        spans.clear();
+        let first_out = self.writer.lines_out;
+        let frame = self.run_frame;
+        self.writer.write_points(
+            self.out,
+            self.run_t0,
+            &run,
+            &frame,
+            &mut spans,
+            &mut self.shaped_clock_s,
+        )?;
+        // One record per written line, in order.
+        debug_assert_eq!(spans.len() as u64, self.writer.lines_out - first_out);
+        for (i, (a, b)) in spans.iter().enumerate() {
+            TimeMapRecord {
+                line_out: first_out + i as u64 + 1,
+                t_a_s: *a,
+                t_b_s: *b,
             }
-            self.spans = spans;
+            .write(self.map)?;
         }
-        // The file's modal feedrate after the original line, for the lines that follow.
+        self.spans = spans;
+        self.run = run;
+        self.run.clear();
+        // The file's frame after the run's last line, for the lines that follow.
+        let after = self.run_frame_after;
+        self.writer.moved_to(self.writer.position(), &after);
+        Ok(())
+    }
+
+    /// An extruder-only move: the x/y command over the rest kept around it, split at its
+    /// quietest sample, with the line itself at the split.
+    fn emit_hold_move(
+        &mut self,
+        line: &PendingLine,
+        m: &MoveEntry,
+        has_f: bool,
+    ) -> Result<(), ShapeError> {
+        self.flush_run()?;
+        let (t0, t1) = (m.pm.t_start_s, m.pm.t_start_s + m.pm.curve.duration_s);
+        let x0 = t0 - m.shift_s;
+        let x1 = x0 + m.rest_s;
+        // The command at the rest's ends and its samples in between (x/y clock).
+        let mut taus = vec![x0];
+        let mut k = (x0 / self.ts).floor() as i64 + 1;
+        while (k as f64) * self.ts < x1 - 0.1 * self.ts {
+            taus.push(k as f64 * self.ts);
+            k += 1;
+        }
+        if x1 > x0 {
+            taus.push(x1);
+        }
+        let us: Vec<[f64; 2]> = taus
+            .iter()
+            .map(|&t| self.command(m.chunk, t).unwrap_or(self.rest_xy))
+            .collect();
+        // Quietest instant: the smallest step to the neighbouring samples.
+        let step = |i: usize| {
+            let a = us[i.saturating_sub(1)];
+            let b = us[(i + 1).min(us.len() - 1)];
+            (b[0] - a[0]).hypot(b[1] - a[1])
+        };
+        let h = (0..us.len())
+            .min_by(|&a, &b| step(a).total_cmp(&step(b)))
+            .unwrap_or(0);
+        let (ze0, ze1) = (
+            [m.pm.mv.start[2], m.pm.mv.start[3]],
+            [m.pm.mv.end[2], m.pm.mv.end[3]],
+        );
+        let pre: Vec<Point> = (1..=h)
+            .map(|i| Point {
+                t_s: taus[i],
+                pos: [us[i][0], us[i][1], ze0[0], ze0[1]],
+            })
+            .collect();
+        let post: Vec<Point> = (h + 1..us.len())
+            .map(|i| Point {
+                t_s: taus[i],
+                pos: [us[i][0], us[i][1], ze1[0], ze1[1]],
+            })
+            .collect();
+        if !pre.is_empty() || !post.is_empty() {
+            self.write_header()?;
+        }
+        self.write_rest(&pre, taus[0], &line.frame_before, t0)?;
+        self.emit_hold(line, has_f, t0, t1)?;
+        self.write_rest(&post, taus[h], &line.frame_after, t1)?;
+        Ok(())
+    }
+
+    /// x/y-only segments of the command at rest around a hold (extra time, mapped to the
+    /// original instant `t_map_s`).
+    fn write_rest(
+        &mut self,
+        pts: &[Point],
+        t_from_s: f64,
+        frame: &CoordFrame,
+        t_map_s: f64,
+    ) -> Result<(), ShapeError> {
+        if pts.is_empty() {
+            return Ok(());
+        }
+        let mut spans = std::mem::take(&mut self.spans);
+        spans.clear();
+        let first_out = self.writer.lines_out;
+        self.writer.write_points(
+            self.out,
+            t_from_s,
+            pts,
+            frame,
+            &mut spans,
+            &mut self.shaped_clock_s,
+        )?;
+        for i in 0..(self.writer.lines_out - first_out) {
+            TimeMapRecord {
+                line_out: first_out + i + 1,
+                t_a_s: t_map_s,
+                t_b_s: t_map_s,
+            }
+            .write(self.map)?;
+        }
+        self.spans = spans;
+        Ok(())
+    }
+
+    /// Writes a line whose x/y stay where the command is (an extruder-only move, or a z
+    /// move at rest) as the slicer wrote it; X/Y words that would move the head to the
+    /// path instead of the command are left out.
+    fn emit_hold(
+        &mut self,
+        line: &PendingLine,
+        has_f: bool,
+        t_a: f64,
+        t_b: f64,
+    ) -> Result<(), ShapeError> {
+        self.flush_run()?;
+        if !has_f {
+            // The line runs at the modal feedrate the slicer set, which segments changed.
+            let want = round_feed(line.frame_before.feed_mm_s, &line.frame_before);
+            if self.writer.feed_file_per_min != Some(want) {
+                let l = format!("G1 F{}", fmt(want, 3));
+                writeln!(self.out, "{l}")?;
+                self.writer.lines_out += 1;
+                self.writer.spend(l.len() + 1);
+            }
+        }
+        let bytes = without_xy_words(&line.bytes);
+        write_line(self.out, &bytes, line.ending)?;
+        self.writer.lines_out += 1;
         self.writer
-            .moved_to(self.writer.position(), &line.frame_after);
+            .spend(bytes.len() + line.ending.as_bytes().len());
+        self.writer.elapse(t_b - t_a);
+        self.record(t_a, t_b)?;
+        self.writer.feed_file_per_min =
+            Some(round_feed(line.frame_after.feed_mm_s, &line.frame_after));
+        let here = self.writer.position();
+        let pos = [here[0], here[1], line.pos_after[2], line.pos_after[3]];
+        self.writer.moved_to(pos, &line.frame_after);
+        self.shaped_clock_s += t_b - t_a;
         Ok(())
     }
 
@@ -841,15 +1150,24 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
         // Tail sample m sits at padded index end_index + m, i.e. (end_index + m)·Ts on the
         // chunk's clock; on the shaped clock it follows the chunk's end.
         let t_end = c.t_end_s;
-        let pts: Vec<Point> = c
-            .tail
-            .iter()
-            .enumerate()
-            .map(|(m, u)| Point {
-                t_s: t_end + ((c.end_index + m as u64) as f64 * self.ts - t_end).max(1e-6),
+        let t_end_original = t_end + c.shift_s;
+        // The tail ends once the command has settled; a stretch where the command no longer
+        // moves takes time for nothing (and written as a dwell it would make Klipper flush
+        // its look-ahead): its samples are left out and the ones after move up.
+        let mut pts: Vec<Point> = Vec::with_capacity(c.tail.len());
+        let mut at = 0u64;
+        let mut prev: Option<[f64; 2]> = None;
+        for u in &c.tail {
+            if prev.is_some_and(|p| (u[0] - p[0]).abs().max((u[1] - p[1]).abs()) <= TAIL_STILL_MM) {
+                continue;
+            }
+            prev = Some(*u);
+            pts.push(Point {
+                t_s: t_end + ((c.end_index + at) as f64 * self.ts - t_end).max(1e-6),
                 pos: [u[0], u[1], c.ze_end[0], c.ze_end[1]],
-            })
-            .collect();
+            });
+            at += 1;
+        }
         let tail_s = pts.last().map_or(0.0, |p| p.t_s - t_end);
         self.write_header()?;
         let mut spans = std::mem::take(&mut self.spans);
@@ -866,8 +1184,8 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
         for i in 0..(self.writer.lines_out - first_out) {
             TimeMapRecord {
                 line_out: first_out + i + 1,
-                t_a_s: t_end,
-                t_b_s: t_end,
+                t_a_s: t_end_original,
+                t_b_s: t_end_original,
             }
             .write(self.map)?;
         }
@@ -882,7 +1200,54 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
     }
 }
 
+/// The line without its X and Y words (a move without x/y motion whose X/Y repeat the
+/// path position: written as it is, they would pull the head from the shaped command's
+/// position back to the path). Lines without X/Y come back unchanged.
+fn without_xy_words(bytes: &[u8]) -> std::borrow::Cow<'_, [u8]> {
+    let mut st = Statement::default();
+    if lex_line(bytes, &mut st).is_err() || !(st.has(b'X') || st.has(b'Y')) {
+        return std::borrow::Cow::Borrowed(bytes);
+    }
+    let mut cut: Vec<(usize, usize)> = st
+        .words
+        .iter()
+        .filter(|w| w.letter == b'X' || w.letter == b'Y')
+        .map(|w| (w.span.start as usize, w.span.end as usize))
+        .collect();
+    cut.sort_unstable();
+    let mut out = Vec::with_capacity(bytes.len());
+    let mut at = 0;
+    for (a, b) in cut {
+        out.extend_from_slice(&bytes[at..a]);
+        at = b;
+        // Drop one separating space after the word.
+        if bytes.get(at) == Some(&b' ') {
+            at += 1;
+        }
+    }
+    out.extend_from_slice(&bytes[at..]);
+    while out.last() == Some(&b' ') {
+        out.pop();
+    }
+    std::borrow::Cow::Owned(out)
+}
+
 fn round_feed(feed_mm_s: f64, frame: &CoordFrame) -> f64 {
     let unit = if frame.inches { 25.4 } else { 1.0 };
     (feed_mm_s * 60.0 / unit * 1000.0).round() / 1000.0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn xy_words_are_cut_out_of_a_hold_line() {
+        assert_eq!(&*without_xy_words(b"G1 E-0.8 F2400"), b"G1 E-0.8 F2400");
+        assert_eq!(
+            &*without_xy_words(b"G1 X10.5 Y20 E-0.8 F2400 ; retract"),
+            b"G1 E-0.8 F2400 ; retract"
+        );
+        assert_eq!(&*without_xy_words(b"G1 E1 X10"), b"G1 E1");
+    }
 }

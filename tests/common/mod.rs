@@ -32,6 +32,16 @@ pub fn bundled_profile(name: &str) -> Profile {
     Profile::from_file(&path).unwrap()
 }
 
+/// A bundled profile without its travel range (for programs that wander anywhere).
+pub fn unbounded_profile(name: &str) -> Profile {
+    let mut p = bundled_profile(name);
+    for l in [&mut p.axes.x.limits, &mut p.axes.y.limits, &mut p.axes.z] {
+        l.position_min_mm = f64::NEG_INFINITY;
+        l.position_max_mm = f64::INFINITY;
+    }
+    p
+}
+
 /// Everything a plan produced.
 pub struct Recorded {
     pub summary: PlanSummary,
@@ -160,7 +170,9 @@ pub fn record_with(
         current,
         sampler,
     };
-    let (mut summary, rec) = plan::plan_items(gcode, profile, rec)?;
+    // The project's S-curve planner, whatever law the profile asks for: these tests check
+    // its guarantees (limits, continuity).
+    let (mut summary, rec) = plan::plan_items_with(gcode, profile, plan::Law::SCurve, rec)?;
     let (_, n) = rec.sampler.finish()?;
     summary.samples = n;
     let (moves, items) = (rec.moves, rec.items);

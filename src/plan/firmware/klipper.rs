@@ -112,7 +112,9 @@ impl KlipperConfig {
 pub struct HostStats {
     /// Look-ahead flushes because step generation caught up ("runout").
     pub runout_flushes: u64,
-    /// Times the next move had to wait for the step generator, and their total (s).
+    /// Times the print time jumped ahead of the committed moves — the machine at rest,
+    /// waiting for the step generator, though the file did not ask for it — and their
+    /// total (s).
     pub stalls: u64,
     /// s.
     pub stall_time_s: f64,
@@ -306,7 +308,6 @@ pub struct KlipperPlanner<S> {
     /// Chunks read so far (batch host).
     chunk: u64,
     stats: HostStats,
-    pending_stall: bool,
     sink: S,
 }
 
@@ -329,7 +330,6 @@ impl<S: ItemSink> KlipperPlanner<S> {
             clock_s: 0.0,
             chunk: 0,
             stats: HostStats::default(),
-            pending_stall: false,
             sink,
         }
     }
@@ -390,6 +390,16 @@ impl<S: ItemSink> KlipperPlanner<S> {
     /// Comes to rest and releases everything (`M400`, a wait, the end of the file), then a
     /// stop item.
     pub fn stop(&mut self, line: u64, reason: StopReason) -> Result<(), PlanError> {
+        if self.cfg.host == HostTiming::Batch
+            && matches!(
+                reason,
+                StopReason::Unknown | StopReason::WaitForTemperature | StopReason::ToolChange
+            )
+        {
+            // Batch mode: heaters do not wait, and a macro Klipper does not know (or a
+            // tool-change macro) queues nothing; the look-ahead is not flushed.
+            return Ok(());
+        }
         self.flush_lookahead(false)?;
         self.sink.item(&PlanItem::Stop {
             t_s: self.clock_s,
@@ -453,10 +463,9 @@ impl<S: ItemSink> KlipperPlanner<S> {
         if let Some(origin) = self.origin {
             let gap = self.print_time - origin - self.clock_s;
             if gap > 1e-12 {
-                if self.pending_stall {
-                    self.stats.stalls += 1;
-                    self.stats.stall_time_s += gap;
-                }
+                // Time at rest the file did not ask for: waiting for step generation.
+                self.stats.stalls += 1;
+                self.stats.stall_time_s += gap;
                 self.sink.item(&PlanItem::Dwell {
                     t_s: self.clock_s,
                     duration_s: gap,
@@ -465,7 +474,6 @@ impl<S: ItemSink> KlipperPlanner<S> {
                 self.clock_s += gap;
             }
         }
-        self.pending_stall = false;
         Ok(())
     }
 
@@ -513,7 +521,6 @@ impl<S: ItemSink> KlipperPlanner<S> {
         self.junction_flush = BUFFER_TIME_HIGH_S;
         if is_runout {
             self.stats.runout_flushes += 1;
-            self.pending_stall = true;
             if self.stats.full_stops > before {
                 let t = self.clock_s;
                 self.sink.item(&PlanItem::Stop {

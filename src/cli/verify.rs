@@ -1,0 +1,103 @@
+//! `hfbf-gcode verify FILE.gcode [--profile P.json] [--json[=FILE]]` — would the firmware run
+//! this file as written? (the checks of [`crate::verify`]).
+
+use std::io::BufReader;
+use std::path::PathBuf;
+
+use clap::Args;
+use serde::Serialize;
+
+use super::output::{open_input, plan_error, render_at, write_text};
+use crate::verify::{self, Severity, VerifyReport};
+
+#[derive(Debug, Args)]
+pub struct VerifyArgs {
+    /// G-code file to check.
+    input: PathBuf,
+    /// Machine profile: nozzle, filament and extruder limits (`extruder`), travel range
+    /// (`limits.position_min_mm`/`position_max_mm`), feed limits, firmware flavor
+    /// [default: the embedded paper-3d-printer].
+    #[arg(long, value_name = "P.json")]
+    profile: Option<PathBuf>,
+    /// Print the report as JSON (to stdout, or to FILE with --json=FILE).
+    #[arg(long, value_name = "FILE", num_args = 0..=1, default_missing_value = "-")]
+    json: Option<PathBuf>,
+    /// Only the summary line, not every violation.
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+#[derive(Serialize)]
+struct VerifyJson<'a> {
+    input: String,
+    passed: bool,
+    #[serde(flatten)]
+    report: &'a VerifyReport,
+}
+
+pub fn run(args: VerifyArgs) -> anyhow::Result<()> {
+    let profile = super::load_profile(args.profile.as_deref())?;
+    let file = open_input(&args.input)?;
+    let report = verify::verify_reader(BufReader::with_capacity(1 << 16, file), &profile, |_| true)
+        .map_err(|e| plan_error(&args.input, e))?;
+    if !args.quiet {
+        for v in &report.violations {
+            let what = match v.severity {
+                Severity::Refused => "refused",
+                Severity::Stretched => "stretched",
+            };
+            eprintln!(
+                "{}",
+                render_at(
+                    &args.input,
+                    v.line,
+                    v.column,
+                    &format!("{} ({what}): {}", v.rule.name(), v.message),
+                    &v.text
+                )
+            );
+        }
+        let shown = report.violations.len() as u64;
+        let total = report.refused + report.stretched;
+        if total > shown {
+            eprintln!("… and {} more", total - shown);
+        }
+    }
+    let summary = format!(
+        "{}: {} lines, {} moves: {} refused, {} stretched ({})",
+        args.input.display(),
+        report.lines,
+        report.moves,
+        report.refused,
+        report.stretched,
+        if report.passed() { "passed" } else { "FAILED" }
+    );
+    match &args.json {
+        Some(path) => {
+            let json = VerifyJson {
+                input: args.input.display().to_string(),
+                passed: report.passed(),
+                report: &report,
+            };
+            let text = serde_json::to_string_pretty(&json)? + "\n";
+            if path.as_os_str() == "-" {
+                print!("{text}");
+            } else {
+                super::output::ensure_report_path(path, &args.input)?;
+                write_text(path, &text)?;
+                eprintln!("{summary}");
+            }
+        }
+        None => println!("{summary}"),
+    }
+    if report.passed() {
+        Ok(())
+    } else {
+        Err(anyhow::anyhow!(
+            "{} would not run as written: {} refused, {} stretched line(s)",
+            args.input.display(),
+            report.refused,
+            report.stretched
+        ))
+    }
+}
