@@ -20,6 +20,7 @@ use crate::plan::Law;
 use crate::profile::Profile;
 use crate::report::sim::{simulate_original, simulate_pair, ReportError, RunReport};
 use crate::shape::{shape_reader_with, ShapeError, ShapeOptions, ShapeStats};
+use crate::verify::{self, Severity};
 
 /// Options shared by every shaping command.
 #[derive(Debug, Args, Clone)]
@@ -260,6 +261,21 @@ pub fn shape_file(
 ) -> anyhow::Result<(ShapeStats, Option<ShapeReport>)> {
     let ts = job.model.sample_time_s;
     let sim = SimOptions::default();
+    // An input the firmware would refuse cannot be made to run by shaping it.
+    let input_check = verify::verify_reader(
+        BufReader::with_capacity(1 << 20, open_input(input)?),
+        &job.model,
+        |v| v.severity == Severity::Refused,
+    )
+    .map_err(|e| plan_error(input, e))?;
+    if !input_check.passed() {
+        return Err(firmware_failure(
+            input,
+            &input_check,
+            "the input",
+            "(if the printer allows it, say so in the profile's extruder or limits section)",
+        ));
+    }
     let mut out = AtomicFile::create(dest)?;
     let mut map = tempfile::tempfile().context("cannot create a temporary file")?;
     let pb = progress_bar(input, job.quiet);
@@ -360,6 +376,26 @@ pub fn shape_file(
         pb.finish_and_clear();
     }
     out.flush()?;
+    if job.controller != Controller::None {
+        // The firmware must take what was written: nothing it refuses, and nothing of ours
+        // it would slow down (lines copied from the input may be slowed as in the original,
+        // where the planner already accounts for it).
+        let verbatim = &stats.verbatim;
+        let report = verify::verify_reader(
+            BufReader::with_capacity(1 << 20, open_input(out.temp_path())?),
+            &job.model,
+            |v| v.severity == Severity::Refused || !verbatim.contains(v.line),
+        )
+        .map_err(|e| plan_error(dest, e))?;
+        if !report.passed() && std::env::var("HFBF_DEBUG_KEEP").is_err() {
+            return Err(firmware_failure(
+                dest,
+                &report,
+                "the shaped file",
+                "(not written)",
+            ));
+        }
+    }
     let report = if want_report {
         let expected = (stats.original_duration_s / ts) as u64;
         let (original, shaped) = if job.controller == Controller::None {
@@ -463,6 +499,36 @@ pub fn shape_file(
         );
     }
     Ok((stats, report))
+}
+
+/// The error for a file the firmware would not run as written: the first violations,
+/// each with its line and a caret, and the counts.
+fn firmware_failure(
+    file: &Path,
+    r: &verify::VerifyReport,
+    what: &str,
+    note: &str,
+) -> anyhow::Error {
+    let mut text = String::new();
+    for v in r.violations.iter().take(5) {
+        let sev = match v.severity {
+            Severity::Refused => "refused",
+            Severity::Stretched => "stretched",
+        };
+        text.push_str(&super::output::render_at(
+            file,
+            v.line,
+            v.column,
+            &format!("{} ({sev}): {}", v.rule.name(), v.message),
+            &v.text,
+        ));
+        text.push('\n');
+    }
+    text.push_str(&format!(
+        "error: {what} would not run as written on the firmware: {} line(s) refused, {} stretched {note}",
+        r.refused, r.stretched
+    ));
+    anyhow::Error::new(super::output::InputError(text))
 }
 
 /// An item sink that keeps nothing (the plan summary is what is wanted).

@@ -232,6 +232,9 @@ pub(crate) struct Horizon {
     pub(crate) coeffs: Coefficients,
     /// G_pb driven by the applied command (state after the last applied sample).
     pub(crate) model: AxisFilter,
+    /// The model before the last batch was applied, and whether that batch was the first
+    /// window's (the model then started at rest at its first sample).
+    before_batch: Option<(AxisFilter, bool)>,
     /// Index of the current window (= batches applied so far).
     pub(crate) j: usize,
 }
@@ -243,6 +246,7 @@ impl Horizon {
             basis,
             coeffs: Coefficients::default(),
             model,
+            before_batch: None,
             j: 0,
         }
     }
@@ -296,6 +300,7 @@ impl Horizon {
     /// window. Returns the N_p command samples.
     pub(crate) fn apply_batch(&mut self, out: &mut Vec<f64>) {
         self.batch_samples(out);
+        self.before_batch = Some((self.model, self.j == 0));
         if self.j == 0 {
             self.model = self.basis.axis.filter_at_rest(out[0]);
         }
@@ -303,6 +308,23 @@ impl Horizon {
             self.model.push(u);
         }
         self.j += 1;
+    }
+
+    /// The last batch was applied as `applied` instead of as computed (the travel range
+    /// gave up part of the compensation): the model carries what was really applied, so
+    /// the next windows correct for it.
+    pub(crate) fn reapply(&mut self, applied: &[f64]) {
+        let Some((before, first)) = self.before_batch else {
+            return;
+        };
+        self.model = if first {
+            self.basis.axis.filter_at_rest(applied[0])
+        } else {
+            before
+        };
+        for &u in applied {
+            self.model.push(u);
+        }
     }
 
     /// The current batch's command from the stored coefficients, without applying it.
@@ -384,6 +406,11 @@ impl StandardFbf {
     /// first window again.
     pub fn restart(&mut self) {
         self.h = Horizon::new(self.h.basis.clone());
+    }
+
+    /// The last batch was applied as `applied` (see [`Horizon::reapply`]).
+    pub fn override_batch(&mut self, applied: &[f64]) {
+        self.h.reapply(applied);
     }
 
     /// Shapes a whole reference (rest at both ends) and returns the command, same length.

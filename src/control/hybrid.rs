@@ -311,6 +311,8 @@ pub struct BatchStats {
 #[derive(Debug, Clone)]
 pub struct HybridFbf {
     h: Horizon,
+    /// The physics model before the last batch, and whether it was a first window.
+    h_before: Option<(crate::model::AxisFilter, bool)>,
     cfg: HybridConfig,
     ridge: RecursiveRidge,
     weights: Option<Weights>,
@@ -384,6 +386,7 @@ impl HybridFbf {
         assert!(cfg.q >= 1 && cfg.p >= 1, "q and p must be at least 1");
         HybridFbf {
             h: Horizon::new(basis),
+            h_before: None,
             ridge: RecursiveRidge::new(cfg.n_features(), cfg.lambda),
             cfg,
             weights: None,
@@ -694,6 +697,7 @@ impl HybridFbf {
         // ŷ_pb of the applied batch: the model's output for the applied command.
         let first = self.h.j == 0;
         let before = self.h.model;
+        self.h_before = Some((before, first));
         self.h.apply_batch(out);
         let mut f = if first {
             self.h.basis.axis().filter_at_rest(out[0])
@@ -743,6 +747,18 @@ impl HybridFbf {
             }
         }
         rf
+    }
+
+    /// The last batch was applied as `applied` instead of as computed (the travel range
+    /// gave up part of the compensation): the physics model and ŷ_pb of the batch follow
+    /// what was really applied. Call before [`HybridFbf::observe`].
+    pub fn override_batch(&mut self, applied: &[f64]) {
+        self.h.reapply(applied);
+        let mut f = match self.h_before {
+            Some((before, false)) => before,
+            _ => self.h.basis.axis().filter_at_rest(applied[0]),
+        };
+        self.pending_ypb = applied.iter().map(|&u| f.push(u)).collect();
     }
 
     /// Takes the measured positions of the last batch (Eq. 28) and updates the

@@ -66,6 +66,19 @@ pub struct StreamShaper {
     last_seen: Option<[f64; 2]>,
     last_cmd: Option<[f64; 2]>,
     ts_s: f64,
+    /// The travel range of x and y (mm): no command leaves it.
+    range: [(f64, f64); 2],
+    /// What the travel range cost, per axis.
+    range_limits: RangeLimits,
+}
+
+/// Compensation given up at the edges of the travel range, per axis `[x, y]`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct RangeLimits {
+    /// Command samples that would have left the travel range.
+    pub samples: [u64; 2],
+    /// The most compensation given up at one sample (mm).
+    pub max_mm: [f64; 2],
 }
 
 #[allow(clippy::large_enum_variant)]
@@ -173,6 +186,7 @@ impl StreamShaper {
                 batch: cfg.batch,
             },
         };
+        let lim = [&model.axes.x.limits, &model.axes.y.limits];
         Ok(StreamShaper {
             kind,
             pending: VecDeque::new(),
@@ -181,6 +195,8 @@ impl StreamShaper {
             last_seen: None,
             last_cmd: None,
             ts_s,
+            range: std::array::from_fn(|a| (lim[a].position_min_mm, lim[a].position_max_mm)),
+            range_limits: RangeLimits::default(),
         })
     }
 
@@ -260,6 +276,38 @@ impl StreamShaper {
             Kind::Hybrid { ctl, .. } => ctl.iter().map(HybridFbf::fallbacks).sum(),
             _ => 0,
         }
+    }
+
+    /// The compensation the travel range made the controllers give up so far.
+    pub fn range_limits(&self) -> RangeLimits {
+        self.range_limits
+    }
+
+    /// Keeps a batch of commands inside the travel range: where a command would leave it,
+    /// the compensation (command − reference) is cut back to what the range leaves room
+    /// for — before the command is applied, so the controller's model and the printer in
+    /// the loop run what is emitted and the next windows correct for it. The reference is
+    /// inside the range (the interpreter refuses moves outside it). Returns whether
+    /// anything changed.
+    fn limit_to_range(&mut self, cmd: &mut [Vec<f64>; 2], refs: &[Vec<f64>; 2]) -> bool {
+        let mut changed = false;
+        for a in 0..2 {
+            let (lo, hi) = self.range[a];
+            if !(lo.is_finite() || hi.is_finite()) {
+                continue;
+            }
+            for (u, &r) in cmd[a].iter_mut().zip(&refs[a]) {
+                let v = u.clamp(lo.min(r), hi.max(r));
+                if v != *u {
+                    let given_up = (v - *u).abs();
+                    self.range_limits.samples[a] += 1;
+                    self.range_limits.max_mm[a] = self.range_limits.max_mm[a].max(given_up);
+                    *u = v;
+                    changed = true;
+                }
+            }
+        }
+        changed
     }
 
     /// Sample time (s).
@@ -429,6 +477,7 @@ impl StreamShaper {
         let refs: [Vec<f64>; 2] =
             std::array::from_fn(|a| self.pending.iter().take(window).map(|r| r[a]).collect());
         let mut cmd: [Vec<f64>; 2] = [Vec::with_capacity(batch), Vec::with_capacity(batch)];
+        // The commands of the batch.
         match &mut self.kind {
             Kind::Fbs { ctl, .. } => {
                 let [cx, cy] = &mut cmd;
@@ -440,12 +489,7 @@ impl StreamShaper {
                     || fy.next_batch(&refs[1], cy),
                 );
             }
-            Kind::Hybrid {
-                ctl,
-                plant,
-                plant_started,
-                ..
-            } => {
+            Kind::Hybrid { ctl, .. } => {
                 let [cx, cy] = &mut cmd;
                 let [hx, hy] = &mut **ctl;
                 both(
@@ -453,37 +497,61 @@ impl StreamShaper {
                     || hx.next_batch(&refs[0], cx),
                     || hy.next_batch(&refs[1], cy),
                 );
-                let mut measured: [Vec<f64>; 2] =
-                    [Vec::with_capacity(batch), Vec::with_capacity(batch)];
-                match plant {
-                    Some(plant) => {
-                        for (&ux, &uy) in cmd[0].iter().zip(&cmd[1]) {
-                            let u = [ux, uy];
-                            let y = if *plant_started {
-                                plant.step(u)
-                            } else {
-                                *plant_started = true;
-                                // CONTRACTS §1: the axis starts at rest in equilibrium.
-                                plant.start(u).unwrap_or(u)
-                            };
-                            measured[0].push(y[0]);
-                            measured[1].push(y[1]);
-                        }
-                    }
-                    None => {
-                        measured = [hx.predict_pending(), hy.predict_pending()];
-                    }
-                }
-                let [mx, my] = &measured;
-                both(
-                    batch >= PARALLEL_MIN_BATCH,
-                    || hx.observe(mx),
-                    || hy.observe(my),
-                );
-                hx.take_stats();
-                hy.take_stats();
             }
             _ => unreachable!(),
+        }
+        // Inside the travel range, and the controllers told what is really applied.
+        if self.limit_to_range(&mut cmd, &refs) {
+            match &mut self.kind {
+                Kind::Fbs { ctl, .. } => {
+                    ctl[0].override_batch(&cmd[0]);
+                    ctl[1].override_batch(&cmd[1]);
+                }
+                Kind::Hybrid { ctl, .. } => {
+                    ctl[0].override_batch(&cmd[0]);
+                    ctl[1].override_batch(&cmd[1]);
+                }
+                _ => unreachable!(),
+            }
+        }
+        // The hybrid controller learns from the printer running what is applied.
+        if let Kind::Hybrid {
+            ctl,
+            plant,
+            plant_started,
+            ..
+        } = &mut self.kind
+        {
+            let [hx, hy] = &mut **ctl;
+            let mut measured: [Vec<f64>; 2] =
+                [Vec::with_capacity(batch), Vec::with_capacity(batch)];
+            match plant {
+                Some(plant) => {
+                    for (&ux, &uy) in cmd[0].iter().zip(&cmd[1]) {
+                        let u = [ux, uy];
+                        let y = if *plant_started {
+                            plant.step(u)
+                        } else {
+                            *plant_started = true;
+                            // CONTRACTS §1: the axis starts at rest in equilibrium.
+                            plant.start(u).unwrap_or(u)
+                        };
+                        measured[0].push(y[0]);
+                        measured[1].push(y[1]);
+                    }
+                }
+                None => {
+                    measured = [hx.predict_pending(), hy.predict_pending()];
+                }
+            }
+            let [mx, my] = &measured;
+            both(
+                batch >= PARALLEL_MIN_BATCH,
+                || hx.observe(mx),
+                || hy.observe(my),
+            );
+            hx.take_stats();
+            hy.take_stats();
         }
         out.extend(cmd[0].iter().zip(&cmd[1]).map(|(&x, &y)| [x, y]));
         self.pending.drain(..batch);

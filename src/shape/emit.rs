@@ -53,6 +53,8 @@ pub struct SegmentWriter {
     pub budget_stretched: u64,
     /// Stand-still time at the ends of written stretches, not written (s).
     pub still_dropped_s: f64,
+    /// The travel range of x, y, z (machine mm): a rounded coordinate never leaves it.
+    pub range: [(f64, f64); 3],
 }
 
 /// A token bucket of output bytes: `rate_b_s` bytes per second of print time, at most
@@ -175,12 +177,19 @@ impl SegmentWriter {
             max_tolerance_used_mm: tolerance_mm,
             budget_stretched: 0,
             still_dropped_s: 0.0,
+            range: [(f64::NEG_INFINITY, f64::INFINITY); 3],
         }
     }
 
     /// Limits the byte rate of what is written (see [`ByteBudget`]).
     pub fn with_budget(mut self, budget: ByteBudget) -> SegmentWriter {
         self.budget = Some(budget);
+        self
+    }
+
+    /// Keeps rounded coordinates inside the travel range `[min, max]` of x, y, z (mm).
+    pub fn with_range(mut self, range: [(f64, f64); 3]) -> SegmentWriter {
+        self.range = range;
         self
     }
 
@@ -303,11 +312,22 @@ impl SegmentWriter {
         let dt = b.t_s - a.t_s;
         let unit = if frame.inches { 25.4 } else { 1.0 };
         let file: [f64; 4] = std::array::from_fn(|i| (b.pos[i] - frame.offset_mm[i]) / unit);
-        let fx = [
+        let mut fx = [
             round(file[0], XYZ_DECIMALS),
             round(file[1], XYZ_DECIMALS),
             round(file[2], XYZ_DECIMALS),
         ];
+        // Rounding must not step over the travel range (the command is inside it).
+        let step = 10f64.powi(-(XYZ_DECIMALS as i32));
+        for (k, v) in fx.iter_mut().enumerate() {
+            let (lo, hi) = self.range[k];
+            let machine = |v: f64| v * unit + frame.offset_mm[k];
+            if machine(*v) > hi && b.pos[k] <= hi {
+                *v = round(*v - step, XYZ_DECIMALS);
+            } else if machine(*v) < lo && b.pos[k] >= lo {
+                *v = round(*v + step, XYZ_DECIMALS);
+            }
+        }
         let prev: [f64; 3] = std::array::from_fn(|i| {
             if self.last_file[i].is_nan() {
                 round((self.last[i] - frame.offset_mm[i]) / unit, XYZ_DECIMALS)

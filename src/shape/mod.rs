@@ -103,6 +103,9 @@ pub struct ShapeStats {
     /// Stand-still time at the end of a written stretch (the command at rest with no
     /// segment after it to carry the time; a dwell would make Klipper flush), left out (s).
     pub still_dropped_s: f64,
+    /// Compensation the travel range made the controllers give up (per axis: command
+    /// samples that would have left it, and the most given up at one, mm).
+    pub range_limited: crate::control::stream::RangeLimits,
     /// Largest distance between the shaped command and the planned path (mm), and where.
     pub max_command_deviation_mm: f64,
     /// 1-based input line of `max_command_deviation_mm`.
@@ -113,6 +116,10 @@ pub struct ShapeStats {
     /// `fbs` instead.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub fallback_from: Option<String>,
+    /// Output lines that are input lines as the slicer wrote them (X/Y words of a hold
+    /// aside): a firmware check tolerates there what the original has too.
+    #[serde(skip)]
+    pub verbatim: LineSet,
     /// Training from a recording, when `--recording` was given.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub training: Option<crate::control::stream::PretrainSummary>,
@@ -144,6 +151,27 @@ pub enum ShapeError {
     /// Writing failed.
     #[error("{0}")]
     Io(#[from] std::io::Error),
+}
+
+/// A set of line numbers (a bit per line).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LineSet(Vec<u64>);
+
+impl LineSet {
+    /// Adds line `n`.
+    pub fn insert(&mut self, n: u64) {
+        let (w, b) = ((n / 64) as usize, n % 64);
+        if self.0.len() <= w {
+            self.0.resize(w + 1, 0);
+        }
+        self.0[w] |= 1 << b;
+    }
+
+    /// Whether line `n` is in the set.
+    pub fn contains(&self, n: u64) -> bool {
+        let (w, b) = ((n / 64) as usize, n % 64);
+        self.0.get(w).is_some_and(|x| x & (1 << b) != 0)
+    }
 }
 
 /// Where an emitted line's motion sits on the original timeline: output line `line_out`
@@ -436,7 +464,11 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
             .with_budget(emit::ByteBudget::new(
                 model.firmware.max_bytes_per_s,
                 model.firmware.burst_bytes,
-            )),
+            ))
+            .with_range(std::array::from_fn(|i| {
+                let l = model.axes.limits()[i];
+                (l.position_min_mm, l.position_max_mm)
+            })),
         out,
         map,
         shaped_clock_s: 0.0,
@@ -491,8 +523,6 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
                 homing: homing > 0,
             }
         };
-        // Homing moves are run by the firmware itself: their planned moves are skipped.
-        let skip_moves = if homing > 0 { moves + homing } else { 0 };
         e.pending.push_back(PendingLine {
             bytes: bytes.to_vec(),
             ending,
@@ -502,7 +532,7 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
             pos_after: interp.machine_position(),
         });
         let items = std::mem::take(&mut la.sink_mut().0);
-        e.items(items, skip_moves)?;
+        e.items(items)?;
         e.emit_ready()?;
         if line_no % 4096 == 0 {
             progress(reader.bytes_read());
@@ -511,7 +541,7 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
     interp.finish(&mut |b| la.push(b))?;
     la.stop(n_lines, StopReason::EndOfFile)?;
     let items = std::mem::take(&mut la.sink_mut().0);
-    e.items(items, 0)?;
+    e.items(items)?;
     e.emit_ready()?;
     e.flush_run()?;
     debug_assert!(e.pending.is_empty(), "every line written");
@@ -523,6 +553,7 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
     e.stats.max_tolerance_used_mm = e.writer.max_tolerance_used_mm;
     e.stats.budget_stretched_segments = e.writer.budget_stretched;
     e.stats.still_dropped_s = e.writer.still_dropped_s;
+    e.stats.range_limited = e.shaper.range_limits();
     e.stats.hybrid_fallbacks = e.shaper.hybrid_fallbacks();
     e.stats.peak_segments_per_s = e.writer.rate.peak_per_s;
     e.stats.segment_time_s = e.shaped_clock_s;
@@ -538,7 +569,10 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
 
 impl<W: Write, M: Write> Engine<'_, W, M> {
     /// Takes planned items: samples them into the shaper, ends chunks at sync points.
-    fn items(&mut self, items: Vec<PlanItem>, mut skip_moves: usize) -> Result<(), ShapeError> {
+    /// Takes released plan items (of this line or earlier ones: the planner releases a move
+    /// once it is final). Homing moves are run by the firmware itself: not shaped, only the
+    /// clock and the position move on.
+    fn items(&mut self, items: Vec<PlanItem>) -> Result<(), ShapeError> {
         for item in items {
             match &item {
                 PlanItem::Move(pm) if pm.mv.kind == MoveKind::Homing => {
@@ -547,11 +581,10 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                     self.sampler.item(&self.on_xy_clock(&item))?;
                     let n = self.sampler_samples().len();
                     self.sample_index += n as u64;
-                    skip_moves = skip_moves.saturating_sub(1);
                     self.last_ze = [pm.mv.end[2], pm.mv.end[3]];
                     self.rest_xy = [pm.mv.end[0], pm.mv.end[1]];
                 }
-                PlanItem::Move(pm) if skip_moves == 0 && is_hold(&pm.mv) => {
+                PlanItem::Move(pm) if is_hold(&pm.mv) => {
                     // An extruder-only move: the x/y command holds still while it runs, so
                     // it takes no time on the x/y clock but the rest kept around it.
                     let d = pm.curve.duration_s;
@@ -571,17 +604,13 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                 }
                 PlanItem::Move(pm) => {
                     self.sample(&self.on_xy_clock(&item))?;
-                    if skip_moves > 0 {
-                        skip_moves -= 1;
-                    } else {
-                        self.moves.push_back(MoveEntry {
-                            pm: pm.clone(),
-                            chunk: self.chunk_id,
-                            shift_s: self.hold_s,
-                            hold: false,
-                            rest_s: 0.0,
-                        });
-                    }
+                    self.moves.push_back(MoveEntry {
+                        pm: pm.clone(),
+                        chunk: self.chunk_id,
+                        shift_s: self.hold_s,
+                        hold: false,
+                        rest_s: 0.0,
+                    });
                     self.last_ze = [pm.mv.end[2], pm.mv.end[3]];
                     self.rest_xy = [pm.mv.end[0], pm.mv.end[1]];
                 }
@@ -796,9 +825,18 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                     homing,
                 } => {
                     let p = self.pending.pop_front().unwrap();
-                    write_line(self.out, &p.bytes, p.ending)?;
+                    // A G0/G1 that does not move (its X/Y are where the path already is)
+                    // would pull the head from the shaped command to the path: its X/Y
+                    // words are left out. Homing lines are written as they are.
+                    let bytes = if homing {
+                        std::borrow::Cow::Borrowed(&p.bytes[..])
+                    } else {
+                        without_xy_words(&p.bytes)
+                    };
+                    write_line(self.out, &bytes, p.ending)?;
                     self.writer.lines_out += 1;
-                    self.writer.spend(p.bytes.len() + p.ending.as_bytes().len());
+                    self.stats.verbatim.insert(self.writer.lines_out);
+                    self.writer.spend(bytes.len() + p.ending.as_bytes().len());
                     if limit && self.header_written {
                         // The shaped motion already obeys the file's limits; keep the
                         // firmware at the ones the segments need.
@@ -1127,6 +1165,7 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
         let bytes = without_xy_words(&line.bytes);
         write_line(self.out, &bytes, line.ending)?;
         self.writer.lines_out += 1;
+        self.stats.verbatim.insert(self.writer.lines_out);
         self.writer
             .spend(bytes.len() + line.ending.as_bytes().len());
         self.writer.elapse(t_b - t_a);
@@ -1205,7 +1244,10 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
 /// position back to the path). Lines without X/Y come back unchanged.
 fn without_xy_words(bytes: &[u8]) -> std::borrow::Cow<'_, [u8]> {
     let mut st = Statement::default();
-    if lex_line(bytes, &mut st).is_err() || !(st.has(b'X') || st.has(b'Y')) {
+    if lex_line(bytes, &mut st).is_err()
+        || !matches!(st.code(), Some((b'G', 0 | 1, None)))
+        || !(st.has(b'X') || st.has(b'Y'))
+    {
         return std::borrow::Cow::Borrowed(bytes);
     }
     let mut cut: Vec<(usize, usize)> = st
@@ -1249,5 +1291,11 @@ mod tests {
             b"G1 E-0.8 F2400 ; retract"
         );
         assert_eq!(&*without_xy_words(b"G1 E1 X10"), b"G1 E1");
+        assert_eq!(
+            &*without_xy_words(b"G0 F9000 X150.745 Y146.521"),
+            b"G0 F9000"
+        );
+        // Other commands' X/Y mean something else.
+        assert_eq!(&*without_xy_words(b"G92 X0 Y0"), b"G92 X0 Y0");
     }
 }

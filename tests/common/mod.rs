@@ -193,3 +193,24 @@ pub fn record_with(
 pub fn record(gcode: &[u8], profile: &Profile, keep_items: bool) -> Result<Recorded, PlanError> {
     record_with(gcode, profile, true, keep_items)
 }
+
+/// A dense stream of short moves (a circle of radius 40 mm at 100 ± 20 mm/s, one line every
+/// `seg_ms` milliseconds for `seconds`): what a shaped file looks like to the firmware's
+/// host. Klipper's batch-mode timing of these streams is measured in firmware_laws.rs.
+/// It starts with 5 s of slow travel: in the first second of a batch run Klipper's timing
+/// depends on the host's wall clock, which no emulation can reproduce.
+pub fn synthetic_stream(seg_ms: u32, seconds: f64) -> String {
+    let mut g = String::from("G90\nM83\nG1 X10 Y10 F600\nG1 X190 Y150 F6000\nG1 X190 Y150 F6000\n");
+    let dt = seg_ms as f64 * 1e-3;
+    let mut t = 0.0;
+    let mut k = 0u64;
+    while t < seconds {
+        let v = 100.0 + 20.0 * (t * 3.0).sin();
+        let th = t * 100.0 / 40.0;
+        let (x, y) = (150.0 + 40.0 * th.cos(), 150.0 + 40.0 * th.sin());
+        g.push_str(&format!("G1 X{x:.4} Y{y:.4} E0.00300 F{:.3}\n", v * 60.0));
+        k += 1;
+        t = k as f64 * dt;
+    }
+    g
+}
