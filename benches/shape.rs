@@ -24,7 +24,7 @@ fn shape(input: &[u8], p: &Profile, controller: Controller) -> (usize, f64) {
         tolerance_mm: 0.001,
         sim: SimOptions::default(),
         max_deviation_mm: 5.0,
-        hold_rest_s: hfbf_gcode::shape::DEFAULT_HOLD_REST_S,
+        hold_rest_s: hfbf_gcode::shape::default_hold_rest_s(p),
     };
     let mut out = Vec::with_capacity(input.len() * 8);
     let mut map = Vec::new();

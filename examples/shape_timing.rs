@@ -1,12 +1,14 @@
-//! Where does a shaped file lose time when re-planned? `cargo run --release --example
-//! shape_timing -- FILE.gcode [controller]`: shapes in memory, re-plans the result with the
-//! limits it sets, and compares every emitted motion line's planned duration with the
-//! original time span it stands for.
+//! Where does a shaped file lose time on the firmware? `cargo run --release --example
+//! shape_timing -- FILE.gcode [controller] [PROFILE.json]`: shapes in memory, re-plans the
+//! result with the firmware's own motion law (Klipper's with its batch-mode host, or
+//! Marlin's), and compares every emitted motion line's duration with the original time
+//! span it stands for.
 use hfbf_gcode::control::track::Controller;
 use hfbf_gcode::model::SimOptions;
-use hfbf_gcode::plan::{plan_items, ItemSink, PlanError, PlanItem};
+use hfbf_gcode::plan::firmware::HostTiming;
+use hfbf_gcode::plan::{plan_items_with, ItemSink, Law, PlanError, PlanItem};
 use hfbf_gcode::profile::Profile;
-use hfbf_gcode::shape::{firmware_profile, shape_reader, ShapeOptions, TimeMapRecord};
+use hfbf_gcode::shape::{shape_reader, ShapeOptions, TimeMapRecord};
 
 struct Moves(Vec<(u64, f64, f64, f64)>);
 impl ItemSink for Moves {
@@ -28,7 +30,10 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let input = std::fs::read(&args[1]).unwrap();
     let controller = Controller::from_name(args.get(2).map_or("fbs", |s| s.as_str())).unwrap();
-    let p = Profile::default_profile();
+    let p = match args.get(3) {
+        Some(path) => Profile::from_file(std::path::Path::new(path)).unwrap(),
+        None => Profile::default_profile(),
+    };
     let mut out = Vec::new();
     let mut map = Vec::new();
     let opts = ShapeOptions {
@@ -36,11 +41,17 @@ fn main() {
         tolerance_mm: 0.001,
         sim: SimOptions::default(),
         max_deviation_mm: 5.0,
-        hold_rest_s: hfbf_gcode::shape::DEFAULT_HOLD_REST_S,
+        hold_rest_s: hfbf_gcode::shape::default_hold_rest_s(&p),
     };
     shape_reader(&input[..], &p, &p, &opts, &mut out, &mut map, |_| {}).unwrap();
-    let fw = firmware_profile(&p);
-    let (_, moves) = plan_items(&out[..], &fw, Moves(Vec::new())).unwrap();
+    let law = Law::firmware(&p, HostTiming::Batch);
+    let (summary, moves) = plan_items_with(&out[..], &p, law, Moves(Vec::new())).unwrap();
+    println!(
+        "firmware ({}): {:.3} s, host {:?}",
+        law.name(),
+        summary.duration_s,
+        summary.firmware_host
+    );
     let mut recs = Vec::new();
     let mut r = &map[..];
     while let Some(x) = TimeMapRecord::read(&mut r).unwrap() {
@@ -50,7 +61,7 @@ fn main() {
     let lines: Vec<&str> = text.lines().collect();
     let mut i = 0;
     let mut loss = Vec::new();
-    let (mut want, mut got) = (0.0, 0.0);
+    let (mut want, mut got, mut extra) = (0.0, 0.0, 0.0);
     for (line, dur, _ve, _vmax) in &moves.0 {
         while i < recs.len() && recs[i].line_out < *line {
             i += 1;
@@ -59,10 +70,19 @@ fn main() {
             let w = recs[i].t_b_s - recs[i].t_a_s;
             want += w;
             got += dur;
-            loss.push((dur - w, *line, w, *dur));
+            if w > 0.0 {
+                loss.push((dur - w, *line, w, *dur));
+            } else {
+                extra += dur;
+            }
         }
     }
-    println!("mapped lines: intended {want:.3} s, re-planned {got:.3} s");
+    println!(
+        "mapped lines: intended {want:.3} s, re-planned {got:.3} s; lines of rest and tails (no original time): {extra:.3} s"
+    );
+    let lost: f64 = loss.iter().filter(|l| l.0 > 0.0).map(|l| l.0).sum();
+    let gained: f64 = loss.iter().filter(|l| l.0 < 0.0).map(|l| l.0).sum();
+    println!("lines slower than intended: +{lost:.3} s, faster: {gained:.3} s");
     loss.sort_by(|a, b| b.0.total_cmp(&a.0));
     println!("most time gained:");
     for (l, line, w, d) in loss.iter().rev().take(6) {

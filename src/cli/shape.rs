@@ -50,9 +50,10 @@ pub struct ShapeSettings {
     pub tolerance: f64,
     /// Rest the x/y command keeps around each retraction, unretraction or prime (ms, at
     /// most the move's own time): the command settles there and holds still at its
-    /// quietest instant while the extruder moves, as written. Extra print time.
-    #[arg(long, value_name = "MS", default_value_t = 1000.0 * crate::shape::DEFAULT_HOLD_REST_S)]
-    pub hold_rest_ms: f64,
+    /// quietest instant while the extruder moves, as written. Extra print time where the
+    /// command moves. [default: half the period of the slower axis' mode, 5 to 40 ms]
+    #[arg(long, value_name = "MS")]
+    pub hold_rest_ms: Option<f64>,
     /// No progress bar and no warnings on stderr.
     #[arg(short, long)]
     pub quiet: bool,
@@ -192,11 +193,10 @@ impl Job {
                 s.tolerance
             );
         }
-        if !(s.hold_rest_ms.is_finite() && (0.0..=1000.0).contains(&s.hold_rest_ms)) {
-            anyhow::bail!(
-                "--hold-rest-ms must be from 0 to 1000 ms, got {}",
-                s.hold_rest_ms
-            );
+        if let Some(ms) = s.hold_rest_ms {
+            if !(ms.is_finite() && (0.0..=1000.0).contains(&ms)) {
+                anyhow::bail!("--hold-rest-ms must be from 0 to 1000 ms, got {ms}");
+            }
         }
         let controller = Controller::from_name(&s.controller).expect("validated by clap");
         if s.recording.is_some() && !matches!(controller, Controller::Hybrid(..)) {
@@ -205,6 +205,9 @@ impl Job {
                 s.controller
             );
         }
+        let hold_rest_s = s
+            .hold_rest_ms
+            .map_or_else(|| crate::shape::default_hold_rest_s(&model), |ms| ms * 1e-3);
         Ok(Job {
             model,
             plant,
@@ -214,7 +217,7 @@ impl Job {
             quiet: s.quiet,
             recording: s.recording.clone(),
             max_deviation_mm: s.max_deviation,
-            hold_rest_s: s.hold_rest_ms * 1e-3,
+            hold_rest_s,
         })
     }
 }
@@ -387,7 +390,7 @@ pub fn shape_file(
             |v| v.severity == Severity::Refused || !verbatim.contains(v.line),
         )
         .map_err(|e| plan_error(dest, e))?;
-        if !report.passed() && std::env::var("HFBF_DEBUG_KEEP").is_err() {
+        if !report.passed() {
             return Err(firmware_failure(
                 dest,
                 &report,

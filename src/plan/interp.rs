@@ -24,7 +24,7 @@ use std::collections::BTreeMap;
 use super::arc::{self, Centre, Segmentation};
 use super::{Block, CornerLimits, FirmwareLimits, Move, MoveKind, PlanError, StopReason};
 use crate::gcode::{SlicerInfo, Statement, SyntaxError};
-use crate::profile::{AxisLimits, Flavor, PlannerSettings, Profile, E, X, Y, Z};
+use crate::profile::{AxisLimits, Flavor, PlannerSettings, Profile, E, RANGE_SLACK_MM, X, Y, Z};
 
 /// Feedrates at or above this are rejected as absurd (mm/s; 10 m/s = 600 000 mm/min).
 pub const MAX_FEED_MM_S: f64 = 10_000.0;
@@ -1058,9 +1058,6 @@ fn positive_word(
         },
     }
 }
-
-/// Rounding room of the travel-range check (mm): coordinates converted from inches.
-const RANGE_SLACK_MM: f64 = 1e-9;
 
 fn fmt_mm(v: f64) -> String {
     let s = format!("{v:.4}");

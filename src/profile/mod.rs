@@ -114,6 +114,11 @@ pub struct AxisLimits {
     pub position_max_mm: f64,
 }
 
+/// Rounding room of every travel-range check (mm): coordinates converted from inches and
+/// relative increments summed in floating point land a few ulps past a bound that the file
+/// reaches exactly. Far below the 1 µm a file can express.
+pub const RANGE_SLACK_MM: f64 = 1e-9;
+
 impl AxisLimits {
     /// Whether the profile gives this axis a travel range.
     pub fn has_travel_range(&self) -> bool {

@@ -22,6 +22,11 @@ pub struct Point {
     pub t_s: f64,
     /// Machine position (mm).
     pub pos: [f64; 4],
+    /// The segment ending here is written alone with this feedrate (file units per minute,
+    /// as the original line had it) instead of the one its timing gives: a z move that the
+    /// firmware runs with its own z limits, accelerating from rest, exactly as it ran the
+    /// original line.
+    pub feed: Option<f64>,
 }
 
 /// Writes segments and counts what it wrote.
@@ -55,10 +60,18 @@ pub struct SegmentWriter {
     pub still_dropped_s: f64,
     /// The travel range of x, y, z (machine mm): a rounded coordinate never leaves it.
     pub range: [(f64, f64); 3],
+    /// The acceleration the shaped file sets in the firmware (mm/s²), for the feedrates.
+    pub accel_mm_s2: Option<f64>,
 }
 
 /// A token bucket of output bytes: `rate_b_s` bytes per second of print time, at most
 /// `burst_bytes` saved up. Every line written spends its bytes.
+///
+/// After the firmware has flushed its look-ahead (the start of the motion, a dwell, a wait
+/// for moves) the bucket starts empty and refills slowly for [`SPARSE_S`]: Klipper's host
+/// then commits nothing until a second of motion is queued, and the 4096-byte read in
+/// which that happens must bring it past 1.5 s (its batch-mode flush timer runs that far
+/// behind), or the look-ahead runs dry and keeps doing so for many reads.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ByteBudget {
     /// Bytes per second of print time.
@@ -67,7 +80,17 @@ pub struct ByteBudget {
     pub burst_bytes: f64,
     /// Bytes available now (negative: owed).
     pub tokens: f64,
+    /// Print time left in the sparse stretch after a flush (s).
+    pub sparse_left_s: f64,
+    /// Whether flushes start sparse stretches (Klipper's host).
+    pub sparse_after_flush: bool,
 }
+
+/// Length of the sparse stretch after a firmware flush (s of print time).
+pub const SPARSE_S: f64 = 2.0;
+/// Byte rate and capacity during it (bytes per second, bytes).
+const SPARSE_RATE_B_S: f64 = 300.0;
+const SPARSE_BURST_BYTES: f64 = 150.0;
 
 /// What [`SegmentWriter::segment`] did.
 enum Wrote {
@@ -86,28 +109,58 @@ const SEGMENT_BYTES: f64 = 34.0;
 const MAX_TOLERANCE_SCALE: f64 = 64.0;
 
 impl ByteBudget {
-    /// A full bucket.
+    /// A bucket at the start of a file (in its sparse stretch).
     pub fn new(rate_b_s: f64, burst_bytes: f64) -> ByteBudget {
         ByteBudget {
             rate_b_s,
             burst_bytes,
             tokens: burst_bytes,
+            sparse_left_s: 0.0,
+            sparse_after_flush: false,
+        }
+    }
+
+    /// With sparse stretches after the firmware's flushes (Klipper), starting with one.
+    pub fn with_sparse_starts(mut self) -> ByteBudget {
+        self.sparse_after_flush = true;
+        self.after_flush();
+        self
+    }
+
+    /// The firmware flushed its look-ahead here: a sparse stretch starts (if asked for).
+    pub fn after_flush(&mut self) {
+        if self.sparse_after_flush {
+            self.sparse_left_s = SPARSE_S;
+            self.tokens = self.tokens.min(SPARSE_BURST_BYTES);
+        }
+    }
+
+    fn rate_and_cap(&self) -> (f64, f64) {
+        if self.sparse_left_s > 0.0 {
+            (SPARSE_RATE_B_S, SPARSE_BURST_BYTES)
+        } else {
+            (self.rate_b_s, self.burst_bytes)
         }
     }
 
     fn elapse(&mut self, dt_s: f64) {
-        self.tokens = (self.tokens + dt_s.max(0.0) * self.rate_b_s).min(self.burst_bytes);
+        let dt = dt_s.max(0.0);
+        let sparse = dt.min(self.sparse_left_s.max(0.0));
+        self.sparse_left_s -= sparse;
+        let (_, cap) = self.rate_and_cap();
+        self.tokens =
+            (self.tokens + sparse * SPARSE_RATE_B_S + (dt - sparse) * self.rate_b_s).min(cap);
     }
 
     fn spend(&mut self, bytes: usize) {
-        // A long verbatim block (comments) is forgiven beyond half a burst of debt.
-        self.tokens = (self.tokens - bytes as f64).max(-0.5 * self.burst_bytes);
+        // Debt beyond a burst (a long verbatim block of comments) is forgiven.
+        self.tokens = (self.tokens - bytes as f64).max(-self.burst_bytes);
     }
 
     /// Tolerance multiplier for the budget left: 1 above half full, doubling for every
     /// tenth of the bucket below that.
     fn tolerance_scale(&self) -> f64 {
-        let f = self.tokens / self.burst_bytes;
+        let f = self.tokens / self.rate_and_cap().1;
         if f >= 0.5 {
             1.0
         } else {
@@ -117,7 +170,7 @@ impl ByteBudget {
 
     /// Shortest duration the next segment may have so the budget is not overdrawn (s).
     fn min_duration_s(&self) -> f64 {
-        ((SEGMENT_BYTES - self.tokens) / self.rate_b_s).max(0.0)
+        ((SEGMENT_BYTES - self.tokens) / self.rate_and_cap().0).max(0.0)
     }
 }
 
@@ -178,12 +231,19 @@ impl SegmentWriter {
             budget_stretched: 0,
             still_dropped_s: 0.0,
             range: [(f64::NEG_INFINITY, f64::INFINITY); 3],
+            accel_mm_s2: None,
         }
     }
 
     /// Limits the byte rate of what is written (see [`ByteBudget`]).
     pub fn with_budget(mut self, budget: ByteBudget) -> SegmentWriter {
         self.budget = Some(budget);
+        self
+    }
+
+    /// Feedrates account for the firmware accelerating into each segment at `accel_mm_s2`.
+    pub fn with_accel(mut self, accel_mm_s2: f64) -> SegmentWriter {
+        self.accel_mm_s2 = Some(accel_mm_s2);
         self
     }
 
@@ -197,6 +257,13 @@ impl SegmentWriter {
     pub fn spend(&mut self, bytes: usize) {
         if let Some(b) = &mut self.budget {
             b.spend(bytes);
+        }
+    }
+
+    /// The firmware flushes its look-ahead at the line just written.
+    pub fn after_flush(&mut self) {
+        if let Some(b) = &mut self.budget {
+            b.after_flush();
         }
     }
 
@@ -235,6 +302,7 @@ impl SegmentWriter {
         let mut anchor = Point {
             t_s: t_from_s,
             pos: self.last,
+            feed: None,
         };
         let mut i = 0;
         while i < points.len() {
@@ -242,7 +310,24 @@ impl SegmentWriter {
             // within the tolerance of it (linear in time, as the firmware runs it):
             // doubling steps, then bisection — O(n log n) checks instead of O(n²).
             const MAX_MERGE: usize = 1000;
-            let last = (points.len() - 1).min(i + MAX_MERGE - 1);
+            // A point with its own feedrate ends a segment of its own: nothing merges into
+            // it or across it.
+            let barrier = points[i..]
+                .iter()
+                .position(|p| p.feed.is_some())
+                .map(|k| i + k);
+            if barrier == Some(i) {
+                let end = points[i];
+                if let Wrote::Line = self.segment(out, &anchor, &end, frame, shaped_clock_s)? {
+                    spans.push((anchor.t_s, end.t_s));
+                }
+                anchor = end;
+                i += 1;
+                continue;
+            }
+            let last = (points.len() - 1)
+                .min(i + MAX_MERGE - 1)
+                .min(barrier.map_or(usize::MAX, |b| b - 1));
             let (scale, min_dur) = match &self.budget {
                 Some(b) => (b.tolerance_scale(), b.min_duration_s()),
                 None => (1.0, 0.0),
@@ -274,12 +359,21 @@ impl SegmentWriter {
                 }
             }
             let mut j = good;
-            if points[j].t_s - anchor.t_s < min_dur && j < points.len() - 1 {
-                // The budget is spent: this segment lasts until it has refilled.
-                while j < points.len() - 1 && points[j].t_s - anchor.t_s < min_dur {
+            if points[j].t_s - anchor.t_s < min_dur && j < last {
+                // The budget is spent: this segment lasts until it has refilled — as far as
+                // it stays within the largest tolerance (a gross chord on a printed line is
+                // worse than a little debt).
+                let hard = self.tolerance_mm * MAX_TOLERANCE_SCALE;
+                let before = j;
+                while j < last
+                    && points[j].t_s - anchor.t_s < min_dur
+                    && fits(&anchor, &points[i..=j + 1], hard)
+                {
                     j += 1;
                 }
-                self.budget_stretched += 1;
+                if j > before {
+                    self.budget_stretched += 1;
+                }
             }
             let end = points[j];
             match self.segment(out, &anchor, &end, frame, shaped_clock_s)? {
@@ -387,8 +481,28 @@ impl SegmentWriter {
         let dist = if len > 0.0 { len } else { de.abs() };
         // Feedrates are kept within [1 mm/s, the velocity limit set]; a feedrate above
         // the limit would not be obeyed. Clamped segments are counted.
-        let raw = dist / dt.max(1e-9) * 60.0 / frame.feed_multiplier.max(1e-9);
         let unit = if frame.inches { 25.4 } else { 1.0 };
+        let mult = frame.feed_multiplier.max(1e-9);
+        let raw = match b.feed {
+            Some(f) => f,
+            None => {
+                // Speed the segment needs (mm/s). The firmware enters it at the previous
+                // segment's speed and accelerates to its feedrate at the acceleration set:
+                // when that is faster, the ramp costs time, won back by a feedrate a little
+                // higher: L/F + (F − v)²/(2·A·F) = dt.
+                let mut v = dist * unit / dt.max(1e-9);
+                if let (Some(prev), Some(a)) = (self.feed_file_per_min, self.accel_mm_s2) {
+                    let v_in = prev * unit * mult / 60.0;
+                    let l = dist * unit;
+                    let b = v_in + a * dt;
+                    let disc = b * b - v_in * v_in - 2.0 * a * l;
+                    if v > v_in && disc > 0.0 {
+                        v = (b - disc.sqrt()).max(v);
+                    }
+                }
+                v * 60.0 / unit / mult
+            }
+        };
         let (lo, hi) = (MIN_FEED_MM_MIN / unit, self.max_feed_mm_min / unit);
         if raw > hi {
             self.clamped += 1;
@@ -509,6 +623,7 @@ mod tests {
             .map(|k| Point {
                 t_s: k as f64 * 0.001,
                 pos: [k as f64 * 0.05, 0.0, 0.2, k as f64 * 0.002],
+                feed: None,
             })
             .collect();
         let mut out = Vec::new();
@@ -536,6 +651,7 @@ mod tests {
                         0.0,
                         0.0333333 * k as f64,
                     ],
+                    feed: None,
                 }
             })
             .collect();

@@ -45,9 +45,19 @@ pub struct ShapeOptions {
     pub max_deviation_mm: f64,
     /// Rest the x/y command keeps around each extruder-only move (s, at most the move's
     /// own duration): the command settles and starts the next move in it, and holds still
-    /// at its quietest instant while the extruder moves. The rest is extra print time.
+    /// at its quietest instant while the extruder moves. The rest is extra print time
+    /// ([`default_hold_rest_s`]).
     pub hold_rest_s: f64,
 }
+
+/// Share of the print time the rests around holds may take (0.8 %), and how many full
+/// rests may be saved up.
+const REST_SHARE: f64 = 0.008;
+const REST_TOKENS_MAX: f64 = 25.0;
+
+/// Around a hold, a command this close to the hold's point counts as quiet (mm): twice the
+/// 1 µm resolution of written coordinates.
+const REST_QUIET_MM: f64 = 0.002;
 
 /// A tail sample this close to the tail's final value counts as settled (mm): half the
 /// 1 µm resolution of written coordinates.
@@ -56,8 +66,18 @@ const TAIL_STILL_MM: f64 = 0.0005;
 /// Most points gathered before a run of motion lines is written out.
 const MAX_RUN_POINTS: usize = 4096;
 
-/// Default [`ShapeOptions::hold_rest_s`] (s).
-pub const DEFAULT_HOLD_REST_S: f64 = 0.02;
+/// Default [`ShapeOptions::hold_rest_s`] (s) for a profile: half the period of the slower
+/// axis' mode (the command settles and prepares the next move on that time scale; measured
+/// on the sample parts, docs/SHAPING.md), between 5 and 40 ms.
+pub fn default_hold_rest_s(model: &Profile) -> f64 {
+    let f = model
+        .axes
+        .x
+        .model
+        .natural_frequency_hz()
+        .min(model.axes.y.model.natural_frequency_hz());
+    (0.5 / f).clamp(0.005, 0.04)
+}
 
 /// What a shaping run did.
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
@@ -85,8 +105,11 @@ pub struct ShapeStats {
     pub holds: u64,
     /// s.
     pub hold_time_s: f64,
-    /// x/y rest kept around the holds (s): print time the shaped file adds.
+    /// x/y rest written around the holds, where the command moves (s): print time the
+    /// shaped file adds.
     pub hold_rest_s: f64,
+    /// `G1 F…` lines of the input left out (the segments carry their own feedrates).
+    pub feed_lines_dropped: u64,
     /// Settling tails written before sync points, and their total time (s).
     pub tails: u64,
     /// s.
@@ -268,6 +291,95 @@ pub fn limit_lines(profile: &Profile) -> Vec<String> {
     }
 }
 
+/// Whether a line is a `G0`/`G1` that only sets the feedrate (no axis word, no comment).
+fn is_feed_only(bytes: &[u8]) -> bool {
+    let mut st = Statement::default();
+    lex_line(bytes, &mut st).is_ok()
+        && matches!(st.code(), Some((b'G', 0 | 1, None)))
+        && st.comment.is_none()
+        && st.words.len() == 1
+        && st.has(b'F')
+}
+
+/// Whether a stop makes the firmware flush its look-ahead (in Klipper's batch runs: heater
+/// waits do not wait, unknown macros and tool changes queue nothing).
+fn flushes_firmware(reason: StopReason) -> bool {
+    matches!(
+        reason,
+        StopReason::Dwell
+            | StopReason::WaitForMoves
+            | StopReason::Homing
+            | StopReason::Pause
+            | StopReason::FirmwareStall
+    )
+}
+
+/// The limit commands that restore, after the file's own limit command `bytes`, the
+/// limits the shaped segments need — only the ones that command changed.
+fn reassert_lines(l: &ShapedLimits, flavor: Flavor, bytes: &[u8]) -> Vec<String> {
+    let mut st = Statement::default();
+    if lex_line(bytes, &mut st).is_err() {
+        return Vec::new();
+    }
+    let (v, a, c) = (
+        fmt(l.velocity_mm_s, 3),
+        fmt(l.acceleration_mm_s2, 3),
+        fmt(l.corner_velocity_mm_s, 3),
+    );
+    let xy = |st: &Statement| st.has(b'X') || st.has(b'Y');
+    let per_min = |x: f64| fmt(x * 60.0, 3);
+    match (flavor, st.code()) {
+        (Flavor::Klipper, Some((b'M', 204, None))) => {
+            vec![format!("SET_VELOCITY_LIMIT ACCEL={a}")]
+        }
+        (Flavor::Klipper, Some(_)) => Vec::new(),
+        (Flavor::Klipper, None) => {
+            let has = |name: &str| {
+                st.params
+                    .iter()
+                    .any(|p| p.name.of(bytes).eq_ignore_ascii_case(name.as_bytes()))
+            };
+            let mut parts = Vec::new();
+            if has("VELOCITY") {
+                parts.push(format!("VELOCITY={v}"));
+            }
+            if has("ACCEL") {
+                parts.push(format!("ACCEL={a}"));
+            }
+            if has("SQUARE_CORNER_VELOCITY") {
+                parts.push(format!("SQUARE_CORNER_VELOCITY={c}"));
+            }
+            if has("MINIMUM_CRUISE_RATIO") || has("ACCEL_TO_DECEL") {
+                parts.push("MINIMUM_CRUISE_RATIO=0".into());
+            }
+            if parts.is_empty() {
+                Vec::new()
+            } else {
+                vec![format!("SET_VELOCITY_LIMIT {}", parts.join(" "))]
+            }
+        }
+        (_, Some((b'M', 201, None))) if xy(&st) => vec![format!("M201 X{a} Y{a}")],
+        (Flavor::RepRap, Some((b'M', 203, None))) if xy(&st) => {
+            vec![format!(
+                "M203 X{} Y{}",
+                per_min(l.velocity_mm_s),
+                per_min(l.velocity_mm_s)
+            )]
+        }
+        (_, Some((b'M', 203, None))) if xy(&st) => vec![format!("M203 X{v} Y{v}")],
+        (_, Some((b'M', 204, None))) if st.has(b'S') || st.has(b'P') || st.has(b'T') => {
+            vec![format!("M204 P{a} T{a}")]
+        }
+        (Flavor::Marlin, Some((b'M', 205, None))) if xy(&st) => vec![format!("M205 X{c} Y{c}")],
+        (Flavor::RepRap, Some((b'M', 566, None))) if xy(&st) => vec![format!(
+            "M566 X{} Y{}",
+            per_min(l.corner_velocity_mm_s),
+            per_min(l.corner_velocity_mm_s)
+        )],
+        _ => Vec::new(),
+    }
+}
+
 /// Whether a lexed line sets motion limits.
 fn is_limit_command(bytes: &[u8], st: &Statement) -> bool {
     match st.code() {
@@ -285,6 +397,8 @@ enum LineKind {
         limit: bool,
         has_f: bool,
         homing: bool,
+        /// The firmware flushes its look-ahead here (a dwell, a wait for the moves, homing).
+        flush: bool,
     },
     /// Produced `n` moves.
     Motion { n: usize, has_f: bool },
@@ -389,12 +503,17 @@ struct Engine<'w, W: Write, M: Write> {
     header_written: bool,
     header: Vec<String>,
     limits: Vec<String>,
+    shaped: ShapedLimits,
+    flavor: Flavor,
     last_ze: [f64; 2],
     /// x/y where the motion so far ends (the last move's exact end).
     rest_xy: [f64; 2],
     /// Extruder-only time so far (s): the x/y command's clock is the original's minus it.
     hold_s: f64,
     hold_rest_s: f64,
+    /// Rest time the holds may still take (s), and the original time it was counted at.
+    rest_tokens_s: f64,
+    rest_clock_s: f64,
     /// Points of consecutive motion lines not yet written, from `run_t0` (s), in the frame
     /// `run_frame` (the frame after the run: `run_frame_after`).
     run: Vec<Point>,
@@ -461,10 +580,21 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
         sampler: Sampler::new(ts, start, Samples::default()),
         shaper,
         writer: SegmentWriter::new(start, opts.tolerance_mm, shaped_limits(model).velocity_mm_s)
-            .with_budget(emit::ByteBudget::new(
-                model.firmware.max_bytes_per_s,
-                model.firmware.burst_bytes,
-            ))
+            .with_budget({
+                let b = emit::ByteBudget::new(
+                    model.firmware.max_bytes_per_s,
+                    model.firmware.burst_bytes,
+                );
+                // Klipper's host waits for a second of motion after every flush, and must
+                // then commit 1.5 s in one read (its batch-mode timing): the stream starts
+                // sparse there.
+                if model.firmware.flavor == Flavor::Klipper {
+                    b.with_sparse_starts()
+                } else {
+                    b
+                }
+            })
+            .with_accel(shaped_limits(model).acceleration_mm_s2)
             .with_range(std::array::from_fn(|i| {
                 let l = model.axes.limits()[i];
                 (l.position_min_mm, l.position_max_mm)
@@ -475,10 +605,14 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
         header_written: false,
         header,
         limits: limit_lines(model),
+        shaped: shaped_limits(model),
+        flavor: model.firmware.flavor,
         last_ze: [start[2], start[3]],
         rest_xy: [start[0], start[1]],
         hold_s: 0.0,
         hold_rest_s: opts.hold_rest_s.max(0.0),
+        rest_tokens_s: REST_TOKENS_MAX * opts.hold_rest_s.max(0.0),
+        rest_clock_s: 0.0,
         run: Vec::new(),
         run_t0: 0.0,
         run_frame: interp.frame(),
@@ -504,12 +638,14 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
         n_lines = line_no;
         lex_line(bytes, &mut st).map_err(|err| crate::plan::syntax_error(line_no, bytes, &err))?;
         let frame_before = interp.frame();
-        let (mut moves, mut homing) = (0usize, 0usize);
+        let (mut moves, mut homing, mut flush) = (0usize, 0usize, false);
         interp.interpret(line_no, bytes, &st, &mut |b| {
             match &b {
                 Block::Move(m) if m.kind == MoveKind::Homing => homing += 1,
                 Block::Move(_) => moves += 1,
-                Block::Dwell { .. } | Block::Stop { .. } | Block::Limits(_) => {}
+                Block::Dwell { .. } => flush = true,
+                Block::Stop { reason, .. } => flush |= flushes_firmware(*reason),
+                Block::Limits(_) => {}
             }
             la.push(b)
         })?;
@@ -521,6 +657,7 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
                 limit: is_limit_command(bytes, &st),
                 has_f,
                 homing: homing > 0,
+                flush,
             }
         };
         e.pending.push_back(PendingLine {
@@ -588,7 +725,15 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                     // An extruder-only move: the x/y command holds still while it runs, so
                     // it takes no time on the x/y clock but the rest kept around it.
                     let d = pm.curve.duration_s;
-                    let rest_s = d.min(self.hold_rest_s);
+                    // The rests may take at most REST_SHARE of the print time: where the
+                    // slicer retracts often, each gets less.
+                    let now = pm.t_start_s;
+                    self.rest_tokens_s = (self.rest_tokens_s
+                        + (now - self.rest_clock_s).max(0.0) * REST_SHARE)
+                        .min(REST_TOKENS_MAX * self.hold_rest_s);
+                    self.rest_clock_s = now;
+                    let rest_s = d.min(self.hold_rest_s).min(self.rest_tokens_s.max(0.0));
+                    self.rest_tokens_s -= rest_s;
                     self.moves.push_back(MoveEntry {
                         pm: pm.clone(),
                         chunk: self.chunk_id,
@@ -599,7 +744,6 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                     self.hold_s += d - rest_s;
                     self.stats.holds += 1;
                     self.stats.hold_time_s += d;
-                    self.stats.hold_rest_s += rest_s;
                     self.last_ze = [pm.mv.end[2], pm.mv.end[3]];
                 }
                 PlanItem::Move(pm) => {
@@ -823,8 +967,16 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                     limit,
                     has_f,
                     homing,
+                    flush,
                 } => {
                     let p = self.pending.pop_front().unwrap();
+                    if is_feed_only(&p.bytes) {
+                        // `G1 F…` alone: the shaped segments carry their own feedrates, and
+                        // a line run as written restores its own (`emit_hold`); written, it
+                        // would only cost the firmware's host bytes.
+                        self.stats.feed_lines_dropped += 1;
+                        continue;
+                    }
                     // A G0/G1 that does not move (its X/Y are where the path already is)
                     // would pull the head from the shaped command to the path: its X/Y
                     // words are left out. Homing lines are written as they are.
@@ -837,10 +989,14 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                     self.writer.lines_out += 1;
                     self.stats.verbatim.insert(self.writer.lines_out);
                     self.writer.spend(bytes.len() + p.ending.as_bytes().len());
+                    if flush {
+                        self.writer.after_flush();
+                    }
                     if limit && self.header_written {
                         // The shaped motion already obeys the file's limits; keep the
-                        // firmware at the ones the segments need.
-                        for l in &self.limits {
+                        // firmware at the ones the segments need (only what this line
+                        // changed: bytes count, see the byte budget).
+                        for l in reassert_lines(&self.shaped, self.flavor, &p.bytes) {
                             writeln!(self.out, "{l}")?;
                             self.writer.lines_out += 1;
                             self.writer.spend(l.len() + 1);
@@ -944,6 +1100,7 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                 pts.push(Point {
                     t_s: t,
                     pos: [u[0], u[1], p[2], p[3]],
+                    feed: None,
                 });
                 true
             };
@@ -972,12 +1129,21 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                     limit_mm: self.max_deviation_mm,
                 });
             }
-            if !moves_xy && pts.len() > 1 {
-                // A z move while the command still settles: one segment, so the firmware
-                // runs it at z's own speed and acceleration as the original did, the x/y
-                // creep riding along. Split into many short segments, every junction would
-                // be limited and the move would take many times longer.
-                pts.drain(..pts.len() - 1);
+            if !moves_xy {
+                // A z move while the command still settles: one segment at the line's own
+                // feedrate, so the firmware runs it with z's own speed and acceleration as
+                // it ran the original, the x/y creep riding along. Split into many short
+                // segments, every junction would be limited and the move would take many
+                // times longer; at the mean speed its timing, from rest, would be off.
+                pts.drain(..pts.len().saturating_sub(1));
+                let fr = &line.frame_before;
+                let unit = if fr.inches { 25.4 } else { 1.0 };
+                if let Some(p) = pts.last_mut() {
+                    // The speed the firmware gave the original line (its feedrate within
+                    // z's limit): asked for as such, it is not slowed again.
+                    let v = m.pm.mv.feed_mm_s.min(m.pm.mv.max_velocity_mm_s);
+                    p.feed = Some(v * 60.0 / unit / fr.feed_multiplier.max(1e-9));
+                }
             }
             // The move's exact end for z and e (and x/y when the chunk ends at rest here).
             if let Some(last) = pts.last_mut() {
@@ -1085,24 +1251,47 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
             [m.pm.mv.start[2], m.pm.mv.start[3]],
             [m.pm.mv.end[2], m.pm.mv.end[3]],
         );
-        let pre: Vec<Point> = (1..=h)
-            .map(|i| Point {
-                t_s: taus[i],
-                pos: [us[i][0], us[i][1], ze0[0], ze0[1]],
-            })
-            .collect();
-        let post: Vec<Point> = (h + 1..us.len())
-            .map(|i| Point {
-                t_s: taus[i],
-                pos: [us[i][0], us[i][1], ze1[0], ze1[1]],
-            })
-            .collect();
+        // Only where the command is away from where it holds does the rest take time: the
+        // quiet stretches next to the hold are left out (the hold's own point is reached
+        // within REST_QUIET_MM of them).
+        let far =
+            |i: usize| (us[i][0] - us[h][0]).abs().max((us[i][1] - us[h][1]).abs()) > REST_QUIET_MM;
+        let mut pre: Vec<Point> = Vec::new();
+        if let Some(last_far) = (0..h).rev().find(|&i| far(i)) {
+            for i in 1..=last_far {
+                pre.push(Point {
+                    t_s: taus[i],
+                    pos: [us[i][0], us[i][1], ze0[0], ze0[1]],
+                    feed: None,
+                });
+            }
+            pre.push(Point {
+                t_s: taus[last_far] + self.ts,
+                pos: [us[h][0], us[h][1], ze0[0], ze0[1]],
+                feed: None,
+            });
+        }
+        let mut post: Vec<Point> = Vec::new();
+        let post_from = taus[h];
+        if let Some(first_far) = (h + 1..us.len()).find(|&i| far(i)) {
+            // Start moving one sample before the command leaves the hold's point.
+            let shift = taus[first_far - 1] - taus[h];
+            for i in first_far..us.len() {
+                post.push(Point {
+                    t_s: taus[i] - shift,
+                    pos: [us[i][0], us[i][1], ze1[0], ze1[1]],
+                    feed: None,
+                });
+            }
+        }
+        self.stats.hold_rest_s += pre.last().map_or(0.0, |p| p.t_s - taus[0])
+            + post.last().map_or(0.0, |p| p.t_s - post_from);
         if !pre.is_empty() || !post.is_empty() {
             self.write_header()?;
         }
         self.write_rest(&pre, taus[0], &line.frame_before, t0)?;
         self.emit_hold(line, has_f, t0, t1)?;
-        self.write_rest(&post, taus[h], &line.frame_after, t1)?;
+        self.write_rest(&post, post_from, &line.frame_after, t1)?;
         Ok(())
     }
 
@@ -1204,6 +1393,7 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
             pts.push(Point {
                 t_s: t_end + ((c.end_index + at) as f64 * self.ts - t_end).max(1e-6),
                 pos: [u[0], u[1], c.ze_end[0], c.ze_end[1]],
+                feed: None,
             });
             at += 1;
         }

@@ -34,7 +34,7 @@ use serde::Serialize;
 
 use crate::gcode::{lex_line, LineReader, Statement};
 use crate::plan::{syntax_error, Block, FirmwareLimits, Interpreter, Move, MoveKind, PlanError};
-use crate::profile::{Flavor, Profile, AXIS_NAMES};
+use crate::profile::{Flavor, Profile, AXIS_NAMES, RANGE_SLACK_MM};
 
 /// Relative slack on speed limits: a feedrate rounded in the file may exceed a limit by
 /// this fraction without being slowed noticeably.
@@ -164,6 +164,8 @@ impl Verifier {
     pub fn new(profile: &Profile) -> Verifier {
         let mut interp = Interpreter::new(profile);
         interp.set_range_check(false);
+        // Arcs as the firmware cuts them: its chords are the moves it checks.
+        interp.firmware_arcs(profile.firmware.arc_resolution_mm);
         let ex = &profile.extruder;
         let ax = profile.axes.limits();
         Verifier {
@@ -274,7 +276,7 @@ impl Verifier {
         for i in 0..3 {
             let (lo, hi) = self.range[i];
             let v = mv.end[i];
-            if v < lo || v > hi {
+            if v < lo - RANGE_SLACK_MM || v > hi + RANGE_SLACK_MM {
                 let (side, bound) = if v < lo {
                     ("below position_min_mm", lo)
                 } else {
