@@ -7,7 +7,7 @@
 //! klipper-batch-test.json` (a cartesian printer with max_velocity 800, max_accel 20000,
 //! square_corner_velocity 5, Klipper's default extruder limits), each file prepared as
 //! a batch run needs it: a first line `SET_KINEMATIC_POSITION X=0 Y=0 Z=0` (homed without
-//! homing) and every `G28` turned into a comment ([`prepare_for_batch`]). Klipper's "move
+//! homing) and every `G28` turned into a comment (`common::prepare_for_batch`). Klipper's "move
 //! span" is the time from the start of the first move to the end of the last.
 //! `tests/klipper_batch.rs` re-measures them when a Klipper clone is at hand.
 
@@ -24,29 +24,6 @@ fn root() -> &'static Path {
 
 fn batch_profile() -> Profile {
     Profile::from_file(&root().join("tests/data/profiles/klipper-batch-test.json")).unwrap()
-}
-
-/// The file as a batch run feeds it to Klipper: homed by a first line, no `G28`.
-pub fn prepare_for_batch(text: &str) -> String {
-    let mut out = String::from("SET_KINEMATIC_POSITION X=0 Y=0 Z=0 ; kbatch preamble\n");
-    for line in text.lines() {
-        let l = line.trim_start();
-        let l = l
-            .strip_prefix(['N', 'n'])
-            .map(|r| {
-                r.trim_start_matches(|c: char| c.is_ascii_digit())
-                    .trim_start()
-            })
-            .unwrap_or(l);
-        let g28 = (l.starts_with("G28") || l.starts_with("g28"))
-            && !l[3..].starts_with(|c: char| c.is_ascii_digit() || c == '.');
-        if g28 {
-            out.push_str("; kbatch: ");
-        }
-        out.push_str(line);
-        out.push('\n');
-    }
-    out
 }
 
 fn klipper_batch(gcode: &str) -> plan::PlanSummary {
@@ -69,7 +46,7 @@ fn the_cube_takes_as_long_as_in_klipper() {
     // Klipper: move span 834.6049615691667 s, 230 full stops (before every retraction and
     // unretraction, and one reversal), no runout.
     let text = std::fs::read_to_string(root().join("gcode-samples/cube.gcode")).unwrap();
-    let s = klipper_batch(&prepare_for_batch(&text));
+    let s = klipper_batch(&common::prepare_for_batch(&text));
     assert!(
         close(s.duration_s, 834.604_961_569_166_7),
         "{}",
@@ -92,7 +69,7 @@ fn an_orcaslicer_file_with_arcs_and_limit_commands_takes_as_long_as_in_klipper()
         .find(|p| p.to_string_lossy().contains("orcaslicer"))
         .unwrap();
     let text = std::fs::read_to_string(path).unwrap();
-    let s = klipper_batch(&prepare_for_batch(&text));
+    let s = klipper_batch(&common::prepare_for_batch(&text));
     assert!(
         close(s.duration_s, 5_439.347_656_754_632),
         "{}",
@@ -105,7 +82,9 @@ fn a_dense_stream_stalls_as_in_klipper_and_a_sparser_one_does_not() {
     // 3 ms lines (37 bytes each, 12 kB per second of print): 4096-byte reads commit too
     // little motion, the look-ahead runs dry. Klipper: 12.806533332454181 s, 5 runouts
     // with 0.9498 s at rest; 5 ms lines: 11.828335240789814 s, none.
-    let s = klipper_batch(&prepare_for_batch(&common::synthetic_stream(3, 8.0)));
+    let s = klipper_batch(&common::prepare_for_batch(&common::synthetic_stream(
+        3, 8.0,
+    )));
     assert!(
         close(s.duration_s, 12.806_533_332_454_181),
         "{}",
@@ -117,7 +96,9 @@ fn a_dense_stream_stalls_as_in_klipper_and_a_sparser_one_does_not() {
         (h.stall_time_s - 0.949_812_183_704_377_6).abs() < 1e-9,
         "{h:?}"
     );
-    let s = klipper_batch(&prepare_for_batch(&common::synthetic_stream(5, 8.0)));
+    let s = klipper_batch(&common::prepare_for_batch(&common::synthetic_stream(
+        5, 8.0,
+    )));
     assert!(
         close(s.duration_s, 11.828_335_240_789_814),
         "{}",
@@ -130,7 +111,7 @@ fn a_dense_stream_stalls_as_in_klipper_and_a_sparser_one_does_not() {
 fn the_ideal_host_never_stalls() {
     let p = batch_profile();
     let s = plan::plan_reader_with(
-        prepare_for_batch(&common::synthetic_stream(3, 8.0)).as_bytes(),
+        common::prepare_for_batch(&common::synthetic_stream(3, 8.0)).as_bytes(),
         &p,
         Law::firmware(&p, HostTiming::Ideal),
         |_: &Sample| Ok(()),

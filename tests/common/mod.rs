@@ -214,3 +214,26 @@ pub fn synthetic_stream(seg_ms: u32, seconds: f64) -> String {
     }
     g
 }
+
+/// The file as a batch run feeds it to Klipper: homed by a first line, no `G28`.
+pub fn prepare_for_batch(text: &str) -> String {
+    let mut out = String::from("SET_KINEMATIC_POSITION X=0 Y=0 Z=0 ; kbatch preamble\n");
+    for line in text.lines() {
+        let l = line.trim_start();
+        let l = l
+            .strip_prefix(['N', 'n'])
+            .map(|r| {
+                r.trim_start_matches(|c: char| c.is_ascii_digit())
+                    .trim_start()
+            })
+            .unwrap_or(l);
+        let g28 = (l.starts_with("G28") || l.starts_with("g28"))
+            && !l[3..].starts_with(|c: char| c.is_ascii_digit() || c == '.');
+        if g28 {
+            out.push_str("; kbatch: ");
+        }
+        out.push_str(line);
+        out.push('\n');
+    }
+    out
+}

@@ -1,0 +1,257 @@
+//! Optional: shaped files run through real Klipper.
+//!
+//! Skips unless `HFBF_KLIPPER_DIR` names a Klipper clone (kept outside this repository)
+//! whose Linux MCU target is built (`out/klipper.dict`: `make menuconfig` → Linux process,
+//! or `CONFIG_MACH_LINUX=y` + `make olddefconfig && make`). `HFBF_KLIPPER_PYTHON` is a
+//! Python with klippy's packages (cffi greenlet jinja2 pyserial; default `python3`).
+//!
+//! ```sh
+//! HFBF_KLIPPER_DIR=/path/to/klipper HFBF_KLIPPER_PYTHON=/path/to/venv/bin/python \
+//!     cargo test --release --test klipper_batch -- --nocapture
+//! ```
+//!
+//! Each case writes a `printer.cfg` from the profile the file is shaped with (a cartesian
+//! printer with the profile's limits, travel range and extruder checks at Klipper's
+//! defaults unless the profile sets them), runs Klipper's batch mode the way its own
+//! regression tests do (`klippy.py printer.cfg -i FILE -o /dev/null -d out/klipper.dict`),
+//! homed by a first `SET_KINEMATIC_POSITION` line with `G28` turned into comments, and
+//! asserts that Klipper runs the original and the shaped file to their end without an
+//! error, and that its print time is the one this project's emulation of Klipper gives
+//! (which the report uses) — for the shaped file also within 1 % of the shaped command's.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command as Process;
+
+use assert_cmd::Command;
+use hfbf_gcode::plan::{self, firmware::HostTiming, Law, Sample};
+use hfbf_gcode::profile::Profile;
+
+fn root() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+struct Klipper {
+    dir: PathBuf,
+    python: String,
+}
+
+fn klipper() -> Option<Klipper> {
+    let dir = PathBuf::from(std::env::var_os("HFBF_KLIPPER_DIR")?);
+    assert!(
+        dir.join("klippy/klippy.py").is_file() && dir.join("out/klipper.dict").is_file(),
+        "HFBF_KLIPPER_DIR={} is not a Klipper clone with out/klipper.dict built",
+        dir.display()
+    );
+    let python = std::env::var("HFBF_KLIPPER_PYTHON").unwrap_or_else(|_| "python3".into());
+    Some(Klipper { dir, python })
+}
+
+/// A Klipper configuration with the profile's printer.
+fn printer_cfg(p: &Profile) -> String {
+    let ax = p.axes.limits();
+    let fw = plan::FirmwareLimits::from_profile(p);
+    let ex = &p.extruder;
+    let mut s = String::new();
+    s += "[mcu]\nserial: /tmp/hfbf_klipper_batch_mcu\n\n";
+    s += &format!(
+        "[printer]\nkinematics: cartesian\nmax_velocity: {}\nmax_accel: {}\n\
+         square_corner_velocity: {}\nminimum_cruise_ratio: {}\nmax_z_velocity: {}\n\
+         max_z_accel: {}\n\n",
+        fw.velocity_mm_s,
+        fw.accel_mm_s2,
+        fw.square_corner_velocity_mm_s,
+        fw.minimum_cruise_ratio,
+        ax[2].velocity_mm_s,
+        ax[2].acceleration_mm_s2
+    );
+    for (i, name) in ["x", "y", "z"].iter().enumerate() {
+        let finite_or = |v: f64, d: f64| if v.is_finite() { v } else { d };
+        let lo = finite_or(ax[i].position_min_mm, -10_000.0);
+        let hi = finite_or(ax[i].position_max_mm, 10_000.0);
+        let pins = 4 * i;
+        s += &format!(
+            "[stepper_{name}]\nstep_pin: gpio{}\ndir_pin: gpio{}\nenable_pin: !gpio{}\n\
+             microsteps: 16\nrotation_distance: {}\nendstop_pin: gpio{}\n\
+             position_endstop: {lo}\nposition_min: {lo}\nposition_max: {hi}\n\
+             homing_positive_dir: False\n\n",
+            pins,
+            pins + 1,
+            pins + 2,
+            if i == 2 { 8 } else { 40 },
+            pins + 3
+        );
+    }
+    s += &format!(
+        "[extruder]\nstep_pin: gpio12\ndir_pin: gpio13\nenable_pin: !gpio14\nmicrosteps: 16\n\
+         rotation_distance: 7.7\nnozzle_diameter: {}\nfilament_diameter: {}\n\
+         max_extrude_cross_section: {}\nmax_extrude_only_distance: {}\n\
+         max_extrude_only_velocity: {}\nmax_extrude_only_accel: {}\n\
+         instantaneous_corner_velocity: {}\n\
+         heater_pin: gpio15\nsensor_type: EPCOS 100K B57560G104F\nsensor_pin: analog0\n\
+         control: pid\npid_Kp: 22.2\npid_Ki: 1.08\npid_Kd: 114\nmin_temp: 0\nmax_temp: 300\n\
+         min_extrude_temp: 0\n\n",
+        ex.nozzle_diameter_mm,
+        ex.filament_diameter_mm,
+        ex.max_extrude_cross_section_mm2,
+        ex.max_extrude_only_distance_mm,
+        ex.max_extrude_only_velocity_mm_s,
+        ex.max_extrude_only_accel_mm_s2,
+        p.planner.extruder_corner_velocity_mm_s
+    );
+    s += "[heater_bed]\nheater_pin: gpio16\nsensor_type: EPCOS 100K B57560G104F\n\
+          sensor_pin: analog1\ncontrol: watermark\nmin_temp: 0\nmax_temp: 130\n\n";
+    s += "[fan]\npin: gpio17\n\n[force_move]\nenable_force_move: True\n\n";
+    s += &format!(
+        "[gcode_arcs]\nresolution: {}\n\n[exclude_object]\n\n[display_status]\n\n",
+        p.firmware.arc_resolution_mm
+    );
+    // Slicer start/end macros as no-ops (a template that queues nothing).
+    for m in [
+        "START_PRINT",
+        "END_PRINT",
+        "PRINT_START",
+        "PRINT_END",
+        "TIMELAPSE_TAKE_FRAME",
+        "M191",
+        "M141",
+        "T0",
+        "T1",
+    ] {
+        s += &format!("[gcode_macro {m}]\ngcode:\n  {{% set _noop = 0 %}}\n\n");
+    }
+    s
+}
+
+/// Klipper's print time at its exit, or the tail of its log.
+fn run_klipper(k: &Klipper, dir: &Path, cfg: &str, gcode: &str) -> Result<f64, String> {
+    let cfg_path = dir.join("printer.cfg");
+    let gcode_path = dir.join("batch.gcode");
+    let log = dir.join("klippy.log");
+    std::fs::write(&cfg_path, cfg).unwrap();
+    std::fs::write(&gcode_path, gcode).unwrap();
+    let status = Process::new(&k.python)
+        .arg(k.dir.join("klippy/klippy.py"))
+        .arg(&cfg_path)
+        .arg("-i")
+        .arg(&gcode_path)
+        .arg("-o")
+        .arg("/dev/null")
+        .arg("-d")
+        .arg(k.dir.join("out/klipper.dict"))
+        .arg("-l")
+        .arg(&log)
+        .status()
+        .expect("klippy runs");
+    let text = std::fs::read_to_string(&log).unwrap_or_default();
+    let tail = || {
+        let lines: Vec<&str> = text.lines().collect();
+        lines[lines.len().saturating_sub(30)..].join("\n")
+    };
+    if !status.success() {
+        return Err(format!("klippy exited with {status}:\n{}", tail()));
+    }
+    let t = text
+        .lines()
+        .filter_map(|l| l.split("Exiting (print time ").nth(1))
+        .filter_map(|r| r.split('s').next()?.parse::<f64>().ok())
+        .next_back();
+    t.ok_or_else(|| format!("no print time in klippy.log:\n{}", tail()))
+}
+
+/// Our emulation of Klipper's batch host on the same prepared file: its move span.
+fn emulated_s(p: &Profile, gcode: &str) -> f64 {
+    plan::plan_reader_with(
+        gcode.as_bytes(),
+        p,
+        Law::firmware(p, HostTiming::Batch),
+        |_: &Sample| Ok(()),
+    )
+    .unwrap()
+    .duration_s
+}
+
+/// Klipper's exit print time is the move span plus its 0.25 s start offset, the exit
+/// dwells (≈ 0.25 s) and any dwell at the end of the file.
+fn assert_klipper_time(what: &str, klipper_s: f64, ours_s: f64) {
+    let d = klipper_s - ours_s;
+    println!(
+        "{what}: Klipper {klipper_s:.3} s, emulated span {ours_s:.3} s (difference {d:+.3} s)"
+    );
+    assert!(
+        (0.0..=0.6 + 1e-4 * ours_s).contains(&d),
+        "{what}: Klipper {klipper_s} s vs emulated {ours_s} s"
+    );
+}
+
+fn case(file: &Path, profile: &Path, controller: &str) {
+    let Some(k) = klipper() else {
+        eprintln!("skipped: set HFBF_KLIPPER_DIR to a Klipper clone with out/klipper.dict");
+        return;
+    };
+    let p = Profile::from_file(profile).unwrap();
+    let cfg = printer_cfg(&p);
+    let dir = tempfile::tempdir().unwrap();
+    let shaped = dir.path().join("shaped.gcode");
+    let report = dir.path().join("r.json");
+    Command::cargo_bin("hfbf-gcode")
+        .unwrap()
+        .arg(file)
+        .arg("-o")
+        .arg(&shaped)
+        .arg("--profile")
+        .arg(profile)
+        .arg("--controller")
+        .arg(controller)
+        .arg("--report")
+        .arg(&report)
+        .arg("-q")
+        .assert()
+        .success();
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    let name = file.file_name().unwrap().to_string_lossy();
+    for (what, path) in [("original", file), ("shaped", shaped.as_path())] {
+        let text = String::from_utf8_lossy(&std::fs::read(path).unwrap()).into_owned();
+        let prepared = common::prepare_for_batch(&text);
+        let klipper_s = run_klipper(&k, dir.path(), &cfg, &prepared)
+            .unwrap_or_else(|e| panic!("{name} ({what}): {e}"));
+        let ours = emulated_s(&p, &prepared);
+        assert_klipper_time(&format!("{name} ({what})"), klipper_s, ours);
+        if what == "shaped" {
+            let command_s = r["firmware"]["command_s"].as_f64().unwrap();
+            assert!(
+                (ours / command_s - 1.0).abs() <= 0.01,
+                "{name}: Klipper runs the shaped file in {ours} s, the command takes {command_s} s"
+            );
+        }
+    }
+}
+
+#[test]
+fn cube_on_the_batch_test_printer() {
+    case(
+        &root().join("gcode-samples/cube.gcode"),
+        &root().join("tests/data/profiles/klipper-batch-test.json"),
+        "hybrid",
+    );
+}
+
+#[test]
+fn superslicer_on_the_k1_max() {
+    case(
+        &root().join("tests/data/gcode/superslicer-2.3.56_klipper.gcode"),
+        &root().join("machine-profiles/creality-k1-max.json"),
+        "hybrid",
+    );
+}
+
+#[test]
+fn bambustudio_on_the_k1_max() {
+    case(
+        &root().join("tests/data/gcode/bambustudio-1.10.2_k1max_klipper.gcode"),
+        &root().join("machine-profiles/creality-k1-max.json"),
+        "fbs",
+    );
+}
