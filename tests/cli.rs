@@ -325,3 +325,63 @@ fn a_closed_stdout_pipe_is_not_an_error() {
     );
     assert!(!String::from_utf8_lossy(&out.stderr).contains("error"));
 }
+
+#[test]
+fn verify_names_line_column_and_rule_and_tolerates_what_the_original_has() {
+    let dir = tempfile::tempdir().unwrap();
+    let profile =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("machine-profiles/creality-k1-max.json");
+    // A retraction merged into 0.1 mm of x/y motion (what issue 7 found), a move off the bed.
+    let bad = write(
+        dir.path(),
+        "bad.gcode",
+        "G90\nM82\nG1 X10 Y10 F3000\nG1 X10.1 Y10 E6.5 F60\nG1 X400 Y10\n",
+    );
+    bin()
+        .arg("verify")
+        .arg(&bad)
+        .arg("--profile")
+        .arg(&profile)
+        .assert()
+        .code(1)
+        .stderr(predicate::str::contains(
+            "bad.gcode:4:14: error: extrusion_cross_section (refused): move exceeds maximum extrusion",
+        ))
+        .stderr(predicate::str::contains(
+            "bad.gcode:5:4: error: out_of_range (refused): move out of range: x = 400.0000 mm",
+        ));
+    // A z lift faster than the profile's z limit: stretched; tolerated only when the
+    // original has the same line.
+    let original = write(
+        dir.path(),
+        "orig.gcode",
+        "G90\nG1 Z5 F3000\nG1 X20 Y20 F3000\n",
+    );
+    let shaped = write(
+        dir.path(),
+        "shaped.gcode",
+        "G90\nG1 Z5 F3000\nG1 X10 Y10 F3000\nG1 X20 Y20\n",
+    );
+    bin()
+        .arg("verify")
+        .arg(&shaped)
+        .arg("--profile")
+        .arg(&profile)
+        .assert()
+        .code(1)
+        .stderr(predicate::str::contains(
+            "shaped.gcode:2:7: error: axis_feedrate (stretched)",
+        ));
+    bin()
+        .arg("verify")
+        .arg(&shaped)
+        .arg("--profile")
+        .arg(&profile)
+        .arg("--original")
+        .arg(&original)
+        .assert()
+        .success()
+        .stdout(predicate::str::contains(
+            "0 refused, 0 stretched, 1 stretched as in the original (passed)",
+        ));
+}

@@ -1,6 +1,7 @@
-//! `hfbf-gcode verify FILE.gcode [--profile P.json] [--json[=FILE]]` — would the firmware run
+//! `hfbf-gcode verify FILE.gcode [--profile P.json] [--original IN.gcode] [--json[=FILE]]` — would the firmware run
 //! this file as written? (the checks of [`crate::verify`]).
 
+use std::collections::HashSet;
 use std::io::BufReader;
 use std::path::PathBuf;
 
@@ -8,6 +9,7 @@ use clap::Args;
 use serde::Serialize;
 
 use super::output::{open_input, plan_error, render_at, write_text};
+use crate::gcode::LineReader;
 use crate::verify::{self, Severity, VerifyReport};
 
 #[derive(Debug, Args)]
@@ -19,6 +21,11 @@ pub struct VerifyArgs {
     /// [default: the embedded paper-3d-printer].
     #[arg(long, value_name = "P.json")]
     profile: Option<PathBuf>,
+    /// The file INPUT was shaped from: a line the firmware would slow down (not refuse)
+    /// that is copied unchanged from it is tolerated, since the original runs it the same
+    /// way (the main job checks its output so).
+    #[arg(long, value_name = "ORIGINAL.gcode")]
+    original: Option<PathBuf>,
     /// Print the report as JSON (to stdout, or to FILE with --json=FILE).
     #[arg(long, value_name = "FILE", num_args = 0..=1, default_missing_value = "-")]
     json: Option<PathBuf>,
@@ -37,9 +44,25 @@ struct VerifyJson<'a> {
 
 pub fn run(args: VerifyArgs) -> anyhow::Result<()> {
     let profile = super::load_profile(args.profile.as_deref())?;
+    let original: HashSet<Vec<u8>> = match &args.original {
+        Some(path) => {
+            let mut reader = LineReader::new(BufReader::with_capacity(1 << 16, open_input(path)?));
+            let mut lines = HashSet::new();
+            while let Some((_, bytes, _)) = reader
+                .next_line()
+                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?
+            {
+                lines.insert(bytes.to_vec());
+            }
+            lines
+        }
+        None => HashSet::new(),
+    };
     let file = open_input(&args.input)?;
-    let report = verify::verify_reader(BufReader::with_capacity(1 << 16, file), &profile, |_| true)
-        .map_err(|e| plan_error(&args.input, e))?;
+    let report = verify::verify_reader(BufReader::with_capacity(1 << 16, file), &profile, |v| {
+        v.severity == Severity::Refused || !original.contains(v.text.as_bytes())
+    })
+    .map_err(|e| plan_error(&args.input, e))?;
     if !args.quiet {
         for v in &report.violations {
             let what = match v.severity {
@@ -64,12 +87,17 @@ pub fn run(args: VerifyArgs) -> anyhow::Result<()> {
         }
     }
     let summary = format!(
-        "{}: {} lines, {} moves: {} refused, {} stretched ({})",
+        "{}: {} lines, {} moves: {} refused, {} stretched{} ({})",
         args.input.display(),
         report.lines,
         report.moves,
         report.refused,
         report.stretched,
+        if report.tolerated > 0 {
+            format!(", {} stretched as in the original", report.tolerated)
+        } else {
+            String::new()
+        },
         if report.passed() { "passed" } else { "FAILED" }
     );
     match &args.json {
