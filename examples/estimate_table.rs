@@ -1,11 +1,15 @@
 //! Prints the README table: planned print time per bundled profile vs the slicer's own
-//! estimate, for every real file in tests/data/gcode.
+//! estimate, for every real file in tests/data/gcode. Each profile plans with its own
+//! motion law (`planner.motion_law`: the K1 Max and MK3S profiles use their firmware's,
+//! the paper printer jerk-limited S-curves); the last column is the K1 Max planned with
+//! S-curves instead, what the reference costs a Klipper user. Travel ranges are left out:
+//! the files are planned on printers they were not sliced for.
 //!
 //! `cargo run --release --example estimate_table`
 
 use std::path::Path;
 
-use hfbf_gcode::plan::{self, PlanError, Sample};
+use hfbf_gcode::plan::{self, Law, PlanError, Sample};
 use hfbf_gcode::profile::Profile;
 
 fn hms(s: f64) -> String {
@@ -20,12 +24,28 @@ fn hms(s: f64) -> String {
 
 fn main() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let profiles: Vec<Profile> = ["paper-3d-printer", "prusa-mk3s", "creality-k1-max"]
-        .iter()
-        .map(|n| {
-            Profile::from_file(&root.join("machine-profiles").join(format!("{n}.json"))).unwrap()
-        })
-        .collect();
+    let load = |n: &str| {
+        let mut p =
+            Profile::from_file(&root.join("machine-profiles").join(format!("{n}.json"))).unwrap();
+        for l in [&mut p.axes.x.limits, &mut p.axes.y.limits, &mut p.axes.z] {
+            l.position_min_mm = f64::NEG_INFINITY;
+            l.position_max_mm = f64::INFINITY;
+        }
+        p
+    };
+    let columns: Vec<(String, Profile, Law)> =
+        ["paper-3d-printer", "prusa-mk3s", "creality-k1-max"]
+            .iter()
+            .map(|n| {
+                let p = load(n);
+                (n.to_string(), p.clone(), Law::of_profile(&p))
+            })
+            .chain(std::iter::once((
+                "creality-k1-max, S-curve".to_string(),
+                load("creality-k1-max"),
+                Law::SCurve,
+            )))
+            .collect();
     let mut files: Vec<_> = std::fs::read_dir(root.join("tests/data/gcode"))
         .unwrap()
         .map(|e| e.unwrap().path())
@@ -33,21 +53,22 @@ fn main() {
         .collect();
     files.sort();
     print!("| file | slicer estimate |");
-    for p in &profiles {
-        print!(" {} |", p.name);
+    for (name, _, _) in &columns {
+        print!(" {name} |");
     }
     println!();
-    println!("|---|---|{}", "---|".repeat(profiles.len()));
+    println!("|---|---|{}", "---|".repeat(columns.len()));
     for f in files {
         let data = std::fs::read(&f).unwrap();
         let mut row = format!("| `{}` |", f.file_name().unwrap().to_string_lossy());
         let mut estimate = None;
         let mut cells = Vec::new();
-        for p in &profiles {
-            let s = plan::plan_reader(&data[..], p, |_: &Sample| -> Result<(), PlanError> {
-                Ok(())
-            })
-            .unwrap();
+        for (_, p, law) in &columns {
+            let s =
+                plan::plan_reader_with(&data[..], p, *law, |_: &Sample| -> Result<(), PlanError> {
+                    Ok(())
+                })
+                .unwrap();
             estimate = s.slicer_estimate_s;
             let rel = s
                 .slicer_estimate_s
