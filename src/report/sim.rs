@@ -795,6 +795,10 @@ pub struct RecordingOptions {
     pub acceleration_noise_mm_s2: f64,
     /// Seed of the noise.
     pub seed: u64,
+    /// Added to every written time (s): a recording starts anywhere on its clock.
+    pub t0_s: f64,
+    /// Constant sensor bias added to `acc_x`, `acc_y` (mm/s²).
+    pub bias_mm_s2: [f64; 2],
 }
 
 /// A small deterministic Gaussian generator (xorshift64* and Box–Muller).
@@ -813,9 +817,105 @@ impl Noise {
     }
 }
 
+/// Writes a recording (CONTRACTS §4) row by row from commanded positions: the virtual
+/// printer steps with every command sample, and each row is written one step late, when
+/// its acceleration (the mean of its left and right limits, CONTRACTS §1) is known.
+pub struct Recorder<'w, W: std::io::Write> {
+    printer: VirtualPrinter,
+    noise: Noise,
+    opts: RecordingOptions,
+    out: &'w mut W,
+    prev: Option<(f64, [f64; 2], [f64; 2])>,
+    line: Vec<u8>,
+    /// Rows written.
+    pub rows: u64,
+}
+
+impl<'w, W: std::io::Write> Recorder<'w, W> {
+    /// Writes the comment and header lines; `source` says what was run.
+    pub fn new(
+        plant: &Profile,
+        sim: SimOptions,
+        opts: RecordingOptions,
+        source: &str,
+        out: &'w mut W,
+    ) -> Result<Recorder<'w, W>, ReportError> {
+        let printer = VirtualPrinter::from_profile(plant, sim)?;
+        writeln!(
+            out,
+            "# simulated by hfbf-gcode {}: {source}; plant {} with its effects; {} Hz; noise {} mm (pos), {} mm/s² (acc); bias x {} y {} mm/s²; seed {}",
+            env!("CARGO_PKG_VERSION"),
+            plant.name,
+            1.0 / plant.sample_time_s,
+            opts.position_noise_mm,
+            opts.acceleration_noise_mm_s2,
+            opts.bias_mm_s2[0],
+            opts.bias_mm_s2[1],
+            opts.seed,
+        )?;
+        let mut header = String::from("t,cmd_x,cmd_y");
+        if opts.position {
+            header.push_str(",pos_x,pos_y");
+        }
+        if opts.acceleration {
+            header.push_str(",acc_x,acc_y");
+        }
+        writeln!(out, "{header}")?;
+        Ok(Recorder {
+            printer,
+            noise: Noise(opts.seed.max(1)),
+            opts,
+            out,
+            prev: None,
+            line: Vec::with_capacity(128),
+            rows: 0,
+        })
+    }
+
+    /// The command at time `t_s` (s, before the recording's t0 is added).
+    pub fn push(&mut self, t_s: f64, u: [f64; 2]) -> std::io::Result<()> {
+        let (y_next, acc) = match self.prev {
+            None => {
+                let y0 = self.printer.start(u).unwrap_or(u);
+                self.prev = Some((t_s, u, y0));
+                return Ok(());
+            }
+            Some(_) => self.printer.step_with_acceleration(u),
+        };
+        let (t, cmd, y) = self.prev.unwrap();
+        let line = &mut self.line;
+        line.clear();
+        crate::report::push_fixed(line, t + self.opts.t0_s, 6);
+        for v in cmd {
+            line.push(b',');
+            crate::report::push_fixed(line, v, 6);
+        }
+        if self.opts.position {
+            for v in y {
+                line.push(b',');
+                let n = self.opts.position_noise_mm * self.noise.gauss();
+                crate::report::push_fixed(line, v + n, 6);
+            }
+        }
+        if self.opts.acceleration {
+            for (i, v) in acc.into_iter().enumerate() {
+                line.push(b',');
+                let n = self.opts.acceleration_noise_mm_s2 * self.noise.gauss();
+                crate::report::push_fixed(line, v + n + self.opts.bias_mm_s2[i], 3);
+            }
+        }
+        line.push(b'\n');
+        self.out.write_all(line)?;
+        self.rows += 1;
+        self.prev = Some((t_s, u, y_next));
+        Ok(())
+    }
+}
+
 /// Simulates a print run of `input` (unshaped, as planned with `profile`) on the virtual
-/// printer built from `plant` and writes it as a recording (CONTRACTS §4) to `out`.
-/// Returns the number of rows.
+/// printer built from `plant` and writes it as a recording (CONTRACTS §4) to `out`, one row
+/// per sample of the profile's Ts (set it to the recording's rate). Returns the number of
+/// rows.
 pub fn record_run<R: BufRead, W: std::io::Write>(
     input: R,
     profile: &Profile,
@@ -824,74 +924,19 @@ pub fn record_run<R: BufRead, W: std::io::Write>(
     opts: RecordingOptions,
     out: &mut W,
 ) -> Result<u64, ReportError> {
-    let mut printer = VirtualPrinter::from_profile(plant, sim)?;
-    let mut noise = Noise(opts.seed.max(1));
-    writeln!(
-        out,
-        "# simulated by hfbf-gcode {}: profile {}, plant {} with its effects; noise {} mm (pos), {} mm/s² (acc)",
-        env!("CARGO_PKG_VERSION"),
-        profile.name,
-        plant.name,
-        opts.position_noise_mm,
-        opts.acceleration_noise_mm_s2
-    )?;
-    let mut header = String::from("t,cmd_x,cmd_y");
-    if opts.position {
-        header.push_str(",pos_x,pos_y");
-    }
-    if opts.acceleration {
-        header.push_str(",acc_x,acc_y");
-    }
-    writeln!(out, "{header}")?;
-    let mut rows = 0u64;
-    let mut prev: Option<(f64, [f64; 2], [f64; 2])> = None;
-    let mut line = Vec::with_capacity(128);
+    let source = format!("G-code planned with profile {}", profile.name);
+    let mut rec = Recorder::new(plant, sim, opts, &source, out)?;
     let mut io_err = None;
     plan_stream(input, profile, Law::of_profile(profile), |_, samples, _| {
         for s in samples {
-            let u = [s.pos[0], s.pos[1]];
-            // The measured state at a sample comes with the step that leaves it: write
-            // each row one step late, when its acceleration is known (CONTRACTS §1).
-            let (y_next, acc) = match prev {
-                None => {
-                    let y0 = printer.start(u).unwrap_or(u);
-                    prev = Some((s.t_s, u, y0));
-                    continue;
-                }
-                Some(_) => printer.step_with_acceleration(u),
-            };
-            let (t, cmd, y) = prev.unwrap();
-            line.clear();
-            crate::report::push_fixed(&mut line, t, 6);
-            for v in cmd {
-                line.push(b',');
-                crate::report::push_fixed(&mut line, v, 6);
-            }
-            if opts.position {
-                for v in y {
-                    line.push(b',');
-                    let n = opts.position_noise_mm * noise.gauss();
-                    crate::report::push_fixed(&mut line, v + n, 6);
-                }
-            }
-            if opts.acceleration {
-                for v in acc {
-                    line.push(b',');
-                    let n = opts.acceleration_noise_mm_s2 * noise.gauss();
-                    crate::report::push_fixed(&mut line, v + n, 3);
-                }
-            }
-            line.push(b'\n');
-            if let Err(e) = out.write_all(&line) {
+            if let Err(e) = rec.push(s.t_s, [s.pos[0], s.pos[1]]) {
                 io_err.get_or_insert(e);
             }
-            rows += 1;
-            prev = Some((s.t_s, u, y_next));
         }
         Ok(())
     })?;
     if let Some(e) = io_err {
         return Err(e.into());
     }
-    Ok(rows)
+    Ok(rec.rows)
 }
