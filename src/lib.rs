@@ -15,6 +15,7 @@
 //!
 //! [`profile`] holds the machine description every stage reads. Only `cli` prints.
 
+pub mod calib;
 pub mod cli;
 pub mod control;
 pub mod gcode;

@@ -1,0 +1,481 @@
+//! Input–output identification of one axis from its command and a measured channel.
+//!
+//! Model (per unit mass, CONTRACTS §1, paper Eq. 29 with Coulomb friction):
+//! ÿ + 2ζω ẏ + ω² y = 2ζω u̇ + ω² u − φ·sgn(ẏ), u the command under first-order hold,
+//! φ = F/m the friction per unit mass. The measured channel is
+//! `acc = g·ÿ + b` (accelerometer: gain g, constant bias b) or `pos = g·y + b`.
+//!
+//! The fit is a time-domain output-error fit by variable projection: for a given (ω, ζ) the
+//! model is exactly discretised under FOH and run over the command, which gives two
+//! regressors — the response to u and the response to the friction force −sgn(ẏ) (the
+//! sign of the linear response's velocity) — and the linear parameters (g, g·φ, b) follow
+//! by least squares (Cholesky of the 3×3 normal equations). Levenberg–Marquardt moves
+//! (ln ω, ζ) on the projected residual. Because friction and bias are in the model, they
+//! do not bias ω and ζ (a ringdown-only fit would read the friction's energy loss as
+//! damping). Accelerations at sample instants are the mean of their left and right limits
+//! (u̇ from the central difference), as the simulator and CONTRACTS §1 define them.
+//!
+//! Standard errors: σ² (JᵀJ)⁻¹ over all five parameters at the optimum, σ² the residual
+//! variance — correct for white measurement noise; unmodelled dynamics make them optimistic.
+
+use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
+
+use super::spectrum::{self, hann, welch, CrossSpectra};
+use crate::model::DiscreteAxis;
+use crate::profile::AxisModel;
+
+/// The measured channel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Channel {
+    /// Acceleration (mm/s²).
+    Acc,
+    /// Position (mm).
+    Pos,
+}
+
+impl Channel {
+    /// `"acc"` or `"pos"`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Channel::Acc => "acc",
+            Channel::Pos => "pos",
+        }
+    }
+}
+
+/// One axis' uniformly sampled data.
+#[derive(Debug, Clone)]
+pub struct AxisData {
+    /// Sample time (s).
+    pub ts_s: f64,
+    /// Time of the first sample (s).
+    pub t0_s: f64,
+    /// Commanded position (mm).
+    pub cmd_mm: Vec<f64>,
+    /// Measured channel.
+    pub meas: Vec<f64>,
+    /// Which channel `meas` is.
+    pub channel: Channel,
+}
+
+/// The identified axis.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct AxisFit {
+    /// Natural frequency (Hz) and its standard error.
+    pub frequency_hz: f64,
+    /// Hz.
+    pub frequency_se_hz: f64,
+    /// Damping ratio and its standard error.
+    pub damping_ratio: f64,
+    /// See `damping_ratio`.
+    pub damping_ratio_se: f64,
+    /// Coulomb friction per unit mass φ = F/m (mm/s²) and its standard error.
+    pub friction_per_mass_mm_s2: f64,
+    /// See `friction_per_mass_mm_s2`.
+    pub friction_per_mass_se_mm_s2: f64,
+    /// Sensor gain g (1 for a calibrated sensor) and its standard error.
+    pub sensor_gain: f64,
+    /// See `sensor_gain`.
+    pub sensor_gain_se: f64,
+    /// Constant sensor bias (channel units).
+    pub sensor_bias: f64,
+    /// RMS of the residual (channel units).
+    pub residual_rms: f64,
+    /// 100·(1 − var(residual)/var(measured)).
+    pub variance_accounted_pct: f64,
+    /// Samples used.
+    pub samples: usize,
+    /// Levenberg–Marquardt iterations.
+    pub iterations: u32,
+}
+
+/// Why an axis cannot be fitted.
+#[derive(Debug, thiserror::Error)]
+pub enum FitError {
+    /// The data cannot determine the model.
+    #[error("{0}")]
+    Data(String),
+}
+
+/// Outputs of the model at (ω, ζ): the two regressors and the linear response's velocity.
+struct Responses {
+    /// Channel response to the command.
+    u: Vec<f64>,
+    /// Channel response to the unit friction force −sgn(ẏ) (per unit mass).
+    f: Vec<f64>,
+}
+
+fn responses(d: &AxisData, omega: f64, zeta: f64, r: &mut Responses) {
+    let model = AxisModel {
+        mass_kg: 1.0,
+        damping_kg_s: 2.0 * zeta * omega,
+        stiffness_kg_s2: omega * omega,
+    };
+    let disc = DiscreteAxis::from_model(&model, d.ts_s);
+    let (phi, g0, g1) = (disc.phi(), disc.gamma0(), disc.gamma1());
+    let (c, k) = (model.damping_kg_s, model.stiffness_kg_s2);
+    let u = &d.cmd_mm;
+    let n = u.len();
+    let ts = d.ts_s;
+    r.u.clear();
+    r.f.clear();
+    r.u.reserve(n);
+    r.f.reserve(n);
+    // At rest in equilibrium with the first command (CONTRACTS §1).
+    let mut z = nalgebra::Vector2::new(u[0], 0.0);
+    let mut zf = nalgebra::Vector2::new(0.0, 0.0);
+    let mut w_prev = 0.0;
+    for i in 0..n {
+        let w = -sign(z[1]);
+        let (y, v) = (z[0], z[1]);
+        let (yf, vf) = (zf[0], zf[1]);
+        match d.channel {
+            Channel::Acc => {
+                let ud = if i == 0 {
+                    0.0
+                } else if i + 1 == n {
+                    0.5 * (u[i] - u[i - 1]) / ts
+                } else {
+                    0.5 * (u[i + 1] - u[i - 1]) / ts
+                };
+                r.u.push(-c * v - k * (y - u[i]) + c * ud);
+                r.f.push(0.5 * (w + if i == 0 { w } else { w_prev }) - c * vf - k * yf);
+            }
+            Channel::Pos => {
+                r.u.push(y);
+                r.f.push(yf);
+            }
+        }
+        if i + 1 < n {
+            z = phi * z + g0 * u[i] + g1 * ((u[i + 1] - u[i]) / ts);
+            // A constant force w over the interval is the model's constant command w/ω².
+            zf = phi * zf + g0 * (w / k);
+        }
+        w_prev = w;
+    }
+}
+
+fn sign(v: f64) -> f64 {
+    if v > 1e-9 {
+        1.0
+    } else if v < -1e-9 {
+        -1.0
+    } else {
+        0.0
+    }
+}
+
+/// The projected fit at (ω, ζ): linear parameters and the residual sum of squares.
+fn project(d: &AxisData, r: &Responses, friction: bool) -> (Vector3<f64>, f64) {
+    let mut a = Matrix3::zeros();
+    let mut b = Vector3::zeros();
+    for i in 0..d.meas.len() {
+        let x = Vector3::new(r.u[i], if friction { r.f[i] } else { 0.0 }, 1.0);
+        a += x * x.transpose();
+        b += x * d.meas[i];
+    }
+    if !friction {
+        a[(1, 1)] = 1.0;
+    }
+    let theta = match a.cholesky() {
+        Some(ch) => ch.solve(&b),
+        None => return (Vector3::zeros(), f64::INFINITY),
+    };
+    let mut rss = 0.0;
+    for i in 0..d.meas.len() {
+        let e = d.meas[i] - theta[0] * r.u[i] - theta[1] * r.f[i] - theta[2];
+        rss += e * e;
+    }
+    (theta, rss)
+}
+
+/// The measured frequency response of an axis: H1 from the commanded acceleration (or
+/// position, for a position channel) to the measured channel, with its coherence.
+pub fn frequency_response(d: &AxisData) -> CrossSpectra {
+    let fs = 1.0 / d.ts_s;
+    let u = &d.cmd_mm;
+    let n = u.len().min(d.meas.len());
+    let input: Vec<f64> = match d.channel {
+        Channel::Acc => (0..n)
+            .map(|i| {
+                if i == 0 || i + 1 >= n {
+                    0.0
+                } else {
+                    (u[i + 1] - 2.0 * u[i] + u[i - 1]) / (d.ts_s * d.ts_s)
+                }
+            })
+            .collect(),
+        Channel::Pos => u[..n].to_vec(),
+    };
+    // Windows of about a second (1 Hz resolution), fewer for short recordings.
+    let mut nseg = 1usize << (usize::BITS - 1 - (fs as usize).max(16).leading_zeros());
+    while nseg > 64 && n < 8 * nseg {
+        nseg /= 2;
+    }
+    welch(&input, &d.meas[..n], fs, nseg, &hann(nseg))
+}
+
+/// Frequency band the command excites: where its spectrum is within 30 dB of its largest
+/// value between 2 Hz and the Nyquist frequency (Hz).
+pub fn excited_band(s: &CrossSpectra) -> Option<(f64, f64)> {
+    let idx: Vec<usize> = (0..s.freq_hz.len()).filter(|&i| s.freq_hz[i] >= 2.0).collect();
+    let max = idx.iter().map(|&i| s.sxx[i]).fold(0.0, f64::max);
+    if max <= 0.0 {
+        return None;
+    }
+    let on: Vec<usize> = idx.into_iter().filter(|&i| s.sxx[i] >= 1e-3 * max).collect();
+    Some((s.freq_hz[*on.first()?], s.freq_hz[*on.last()?]))
+}
+
+/// A starting point (Hz, ζ) from the measured frequency response: the largest |H1| where
+/// the command excites the axis and the coherence exceeds 0.5, ζ from the half-power width
+/// of |H1|².
+pub fn initial_guess(d: &AxisData) -> Option<(f64, f64)> {
+    let s = frequency_response(d);
+    let (lo, hi) = excited_band(&s)?;
+    let mag2: Vec<f64> = (0..s.freq_hz.len())
+        .map(|i| {
+            let f = s.freq_hz[i];
+            if f >= lo.max(2.0) && f <= hi && s.coherence(i) > 0.5 {
+                s.h1(i).norm_sqr()
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let (f, _, i) = spectrum::peak(&s.freq_hz, &mag2, lo.max(2.0), hi)?;
+    if mag2[i] <= 0.0 {
+        return None;
+    }
+    let zeta = spectrum::half_power_damping(&s.freq_hz, &mag2, i)
+        .unwrap_or(0.05)
+        .clamp(0.01, 0.3);
+    Some((f, zeta))
+}
+
+/// Fits the axis starting from `f0_hz`, `zeta0`.
+pub fn fit_axis(d: &AxisData, f0_hz: f64, zeta0: f64) -> Result<AxisFit, FitError> {
+    let n = d.meas.len();
+    if n < 100 || d.cmd_mm.len() != n {
+        return Err(FitError::Data(format!("{n} samples are too few to fit")));
+    }
+    let friction = true;
+    let mut r = Responses {
+        u: Vec::new(),
+        f: Vec::new(),
+    };
+    let clamp_zeta = |z: f64| z.clamp(1e-4, 0.95);
+    let eval = |p: [f64; 2], r: &mut Responses| {
+        responses(d, p[0].exp(), clamp_zeta(p[1]), r);
+        project(d, r, friction)
+    };
+    let mut p = [(std::f64::consts::TAU * f0_hz).ln(), clamp_zeta(zeta0)];
+    let (mut theta, mut rss) = eval(p, &mut r);
+    let mut lambda = 1e-3;
+    let mut iterations = 0;
+    let steps = [1e-4, 1e-4];
+    let mut base = vec![0.0; n];
+    let mut jac = [vec![0.0; n], vec![0.0; n]];
+    for _ in 0..60 {
+        iterations += 1;
+        // Residual and its Jacobian by forward differences of the projected model.
+        for i in 0..n {
+            base[i] = theta[0] * r.u[i] + theta[1] * r.f[i] + theta[2];
+        }
+        for (j, col) in jac.iter_mut().enumerate() {
+            let mut q = p;
+            q[j] += steps[j];
+            let (th, _) = eval(q, &mut r);
+            for i in 0..n {
+                col[i] = (th[0] * r.u[i] + th[1] * r.f[i] + th[2] - base[i]) / steps[j];
+            }
+        }
+        let mut jtj = nalgebra::Matrix2::zeros();
+        let mut jtr = nalgebra::Vector2::zeros();
+        for i in 0..n {
+            let e = d.meas[i] - base[i];
+            let g = nalgebra::Vector2::new(jac[0][i], jac[1][i]);
+            jtj += g * g.transpose();
+            jtr += g * e;
+        }
+        let mut improved = false;
+        for _ in 0..12 {
+            let mut m = jtj;
+            m[(0, 0)] *= 1.0 + lambda;
+            m[(1, 1)] *= 1.0 + lambda;
+            let Some(ch) = m.cholesky() else {
+                lambda *= 10.0;
+                continue;
+            };
+            let dp = ch.solve(&jtr);
+            let q = [p[0] + dp[0], clamp_zeta(p[1] + dp[1])];
+            let (th, rss_q) = eval(q, &mut r);
+            if rss_q < rss {
+                let rel = (rss - rss_q) / rss.max(f64::MIN_POSITIVE);
+                p = q;
+                theta = th;
+                rss = rss_q;
+                lambda = (lambda * 0.3).max(1e-9);
+                improved = true;
+                if rel < 1e-9 || (dp[0].abs() < 1e-7 && dp[1].abs() < 1e-7) {
+                    return finish(d, p, theta, rss, iterations, &mut r, friction);
+                }
+                break;
+            }
+            lambda *= 10.0;
+        }
+        if !improved {
+            break;
+        }
+        let _ = eval(p, &mut r);
+    }
+    let _ = eval(p, &mut r);
+    finish(d, p, theta, rss, iterations, &mut r, friction)
+}
+
+fn finish(
+    d: &AxisData,
+    p: [f64; 2],
+    theta: Vector3<f64>,
+    rss: f64,
+    iterations: u32,
+    r: &mut Responses,
+    friction: bool,
+) -> Result<AxisFit, FitError> {
+    let n = d.meas.len();
+    // Full Jacobian over (ln ω, ζ, g, gφ, b), θ held for the first two columns.
+    responses(d, p[0].exp(), p[1], r);
+    let model = |r: &Responses, i: usize| theta[0] * r.u[i] + theta[1] * r.f[i] + theta[2];
+    let base: Vec<f64> = (0..n).map(|i| model(r, i)).collect();
+    let cols_lin = (r.u.clone(), r.f.clone());
+    let mut jac_nl = [vec![0.0; n], vec![0.0; n]];
+    for (j, col) in jac_nl.iter_mut().enumerate() {
+        let h = 1e-5;
+        let mut q = p;
+        q[j] += h;
+        responses(d, q[0].exp(), q[1], r);
+        for i in 0..n {
+            col[i] = (model(r, i) - base[i]) / h;
+        }
+    }
+    let mut jtj = SMatrix::<f64, 5, 5>::zeros();
+    for i in 0..n {
+        let g = SVector::<f64, 5>::from([
+            jac_nl[0][i],
+            jac_nl[1][i],
+            cols_lin.0[i],
+            if friction { cols_lin.1[i] } else { 0.0 },
+            1.0,
+        ]);
+        jtj += g * g.transpose();
+    }
+    if !friction {
+        jtj[(3, 3)] = 1.0;
+    }
+    let sigma2 = rss / (n as f64 - 5.0).max(1.0);
+    let var = |k: usize| -> f64 {
+        match jtj.cholesky() {
+            Some(ch) => {
+                let mut e = SVector::<f64, 5>::zeros();
+                e[k] = 1.0;
+                (ch.solve(&e)[k] * sigma2).max(0.0)
+            }
+            None => f64::INFINITY,
+        }
+    };
+    let omega = p[0].exp();
+    let f = omega / std::f64::consts::TAU;
+    let mean = d.meas.iter().sum::<f64>() / n as f64;
+    let var_meas = d.meas.iter().map(|m| (m - mean).powi(2)).sum::<f64>() / n as f64;
+    let g = theta[0];
+    let phi = if g != 0.0 { theta[1] / g } else { 0.0 };
+    Ok(AxisFit {
+        frequency_hz: f,
+        frequency_se_hz: f * var(0).sqrt(),
+        damping_ratio: p[1],
+        damping_ratio_se: var(1).sqrt(),
+        friction_per_mass_mm_s2: phi,
+        friction_per_mass_se_mm_s2: var(3).sqrt() / g.abs().max(1e-12),
+        sensor_gain: g,
+        sensor_gain_se: var(2).sqrt(),
+        sensor_bias: theta[2],
+        residual_rms: (rss / n as f64).sqrt(),
+        variance_accounted_pct: 100.0 * (1.0 - rss / n as f64 / var_meas.max(f64::MIN_POSITIVE)),
+        samples: n,
+        iterations,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{SimOptions, VirtualAxis};
+    use crate::profile::{AxisModel, Effect, MotionAxis, Profile};
+
+    /// A chirp-like command: Klipper's swept pulses, integrated.
+    fn sweep(ts: f64, f_end: f64) -> Vec<f64> {
+        let o = crate::calib::gen::GenOptions {
+            freq_end_hz: f_end,
+            hz_per_s: 2.0,
+            ..Default::default()
+        };
+        let pieces = crate::calib::gen::pulse_pieces(&o, 1e9);
+        let mut u = vec![0.0; 200];
+        let (mut x, mut v) = (0.0f64, 0.0f64);
+        let mut t_in = 0.0;
+        for (t, a, _) in pieces {
+            while t_in + ts <= t {
+                t_in += ts;
+                x += v * ts + 0.5 * a * ts * ts;
+                v += a * ts;
+                u.push(x);
+            }
+            // Remainder of the piece carried into the next sample (approximately).
+            t_in -= t;
+        }
+        u.extend(std::iter::repeat_n(x, 500));
+        u
+    }
+
+    #[test]
+    fn recovers_frequency_and_damping_despite_friction_and_bias() {
+        let ts = 1.0 / 3200.0;
+        let (f_n, zeta, m) = (47.0, 0.06, 0.8);
+        let w = std::f64::consts::TAU * f_n;
+        let model = AxisModel {
+            mass_kg: m,
+            damping_kg_s: 2.0 * zeta * m * w,
+            stiffness_kg_s2: m * w * w,
+        };
+        let u = sweep(ts, 110.0);
+        let axis_def = MotionAxis {
+            model,
+            limits: Profile::default_profile().axes.x.limits,
+            effects: vec![Effect::CoulombFriction { force: 100.0 }],
+        };
+        let mut axis = VirtualAxis::new(&axis_def, ts, SimOptions::default()).unwrap();
+        axis.start(u[0]).unwrap();
+        let mut meas = Vec::with_capacity(u.len());
+        for i in 1..u.len() {
+            let (_, a) = axis.step_with_acceleration(u[i]);
+            meas.push(a + 25.0);
+        }
+        let u = u[..u.len() - 1].to_vec();
+        let d = AxisData {
+            ts_s: ts,
+            t0_s: 0.0,
+            cmd_mm: u,
+            meas,
+            channel: Channel::Acc,
+        };
+        let (f0, z0) = initial_guess(&d).unwrap();
+        assert!((f0 / f_n - 1.0).abs() < 0.05, "{f0}");
+        let fit = fit_axis(&d, f0, z0).unwrap();
+        assert!((fit.frequency_hz / f_n - 1.0).abs() < 0.002, "{fit:?}");
+        assert!((fit.damping_ratio / zeta - 1.0).abs() < 0.03, "{fit:?}");
+        // The simulator smooths the friction's sign near zero velocity: within 20 %.
+        assert!((fit.friction_per_mass_mm_s2 - 100.0 / m).abs() < 0.2 * 100.0 / m, "{fit:?}");
+        assert!((fit.sensor_bias - 25.0).abs() < 2.0, "{fit:?}");
+        assert!(fit.variance_accounted_pct > 99.0, "{fit:?}");
+    }
+}
