@@ -18,6 +18,9 @@
 //! Standard errors: σ² (JᵀJ)⁻¹ over all five parameters at the optimum, σ² the residual
 //! variance — correct for white measurement noise; unmodelled dynamics make them optimistic.
 
+// Loops run over several sample arrays at once; an index reads best there.
+#![allow(clippy::needless_range_loop)]
+
 use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
 use super::spectrum::{self, hann, welch, CrossSpectra};
@@ -150,6 +153,12 @@ fn responses(d: &AxisData, omega: f64, zeta: f64, r: &mut Responses) {
             z = phi * z + g0 * u[i] + g1 * ((u[i + 1] - u[i]) / ts);
             // A constant force w over the interval is the model's constant command w/ω².
             zf = phi * zf + g0 * (w / k);
+            // A state decaying at rest would become subnormal (100× slower arithmetic).
+            for v in z.iter_mut().chain(zf.iter_mut()) {
+                if v.abs() < 1e-150 {
+                    *v = 0.0;
+                }
+            }
         }
         w_prev = w;
     }
@@ -218,12 +227,17 @@ pub fn frequency_response(d: &AxisData) -> CrossSpectra {
 /// Frequency band the command excites: where its spectrum is within 30 dB of its largest
 /// value between 2 Hz and the Nyquist frequency (Hz).
 pub fn excited_band(s: &CrossSpectra) -> Option<(f64, f64)> {
-    let idx: Vec<usize> = (0..s.freq_hz.len()).filter(|&i| s.freq_hz[i] >= 2.0).collect();
+    let idx: Vec<usize> = (0..s.freq_hz.len())
+        .filter(|&i| s.freq_hz[i] >= 2.0)
+        .collect();
     let max = idx.iter().map(|&i| s.sxx[i]).fold(0.0, f64::max);
     if max <= 0.0 {
         return None;
     }
-    let on: Vec<usize> = idx.into_iter().filter(|&i| s.sxx[i] >= 1e-3 * max).collect();
+    let on: Vec<usize> = idx
+        .into_iter()
+        .filter(|&i| s.sxx[i] >= 1e-3 * max)
+        .collect();
     Some((s.freq_hz[*on.first()?], s.freq_hz[*on.last()?]))
 }
 
@@ -406,6 +420,24 @@ fn finish(
     })
 }
 
+/// Measured minus fitted, per sample.
+pub fn residual(d: &AxisData, fit: &AxisFit) -> Vec<f64> {
+    let mut r = Responses {
+        u: Vec::new(),
+        f: Vec::new(),
+    };
+    responses(
+        d,
+        std::f64::consts::TAU * fit.frequency_hz,
+        fit.damping_ratio,
+        &mut r,
+    );
+    let gphi = fit.sensor_gain * fit.friction_per_mass_mm_s2;
+    (0..d.meas.len())
+        .map(|i| d.meas[i] - fit.sensor_gain * r.u[i] - gphi * r.f[i] - fit.sensor_bias)
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -474,7 +506,10 @@ mod tests {
         assert!((fit.frequency_hz / f_n - 1.0).abs() < 0.002, "{fit:?}");
         assert!((fit.damping_ratio / zeta - 1.0).abs() < 0.03, "{fit:?}");
         // The simulator smooths the friction's sign near zero velocity: within 20 %.
-        assert!((fit.friction_per_mass_mm_s2 - 100.0 / m).abs() < 0.2 * 100.0 / m, "{fit:?}");
+        assert!(
+            (fit.friction_per_mass_mm_s2 - 100.0 / m).abs() < 0.2 * 100.0 / m,
+            "{fit:?}"
+        );
         assert!((fit.sensor_bias - 25.0).abs() < 2.0, "{fit:?}");
         assert!(fit.variance_accounted_pct > 99.0, "{fit:?}");
     }

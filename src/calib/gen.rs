@@ -172,7 +172,8 @@ pub fn calibration_program(profile: &Profile, o: &GenOptions) -> Result<String, 
         )));
     }
     let lim = [profile.axes.x.limits, profile.axes.y.limits];
-    let centre: [f64; 2] = std::array::from_fn(|i| 0.5 * (lim[i].position_min_mm + lim[i].position_max_mm));
+    let centre: [f64; 2] =
+        std::array::from_fn(|i| 0.5 * (lim[i].position_min_mm + lim[i].position_max_mm));
     let mut w = Writer {
         text: String::new(),
         profile,
@@ -182,10 +183,14 @@ pub fn calibration_program(profile: &Profile, o: &GenOptions) -> Result<String, 
         parts: Vec::new(),
     };
     let travel_v = lim[0].velocity_mm_s.min(lim[1].velocity_mm_s).min(100.0);
-    let travel_a = lim[0].acceleration_mm_s2.min(lim[1].acceleration_mm_s2).min(2000.0);
+    let travel_a = lim[0]
+        .acceleration_mm_s2
+        .min(lim[1].acceleration_mm_s2)
+        .min(2000.0);
     w.text.push_str("G21\nG90\nM83\n");
     if profile.firmware.flavor == Flavor::Klipper {
-        w.text.push_str("SET_VELOCITY_LIMIT MINIMUM_CRUISE_RATIO=0\n");
+        w.text
+            .push_str("SET_VELOCITY_LIMIT MINIMUM_CRUISE_RATIO=0\n");
     }
     let z = &profile.axes.z;
     if z.position_min_mm.is_finite() {
@@ -238,16 +243,22 @@ pub fn calibration_program(profile: &Profile, o: &GenOptions) -> Result<String, 
         // Part 2: ringing moves at several accelerations.
         let t0 = w.t_s;
         let d = (0.2 * span).min(40.0);
-        w.comment(&format!("{name}: ringing moves of {d:.1} mm at 25, 50, 100 % of {} mm/s²", l.acceleration_mm_s2));
+        w.comment(&format!(
+            "{name}: ringing moves of {d:.1} mm at 25, 50, 100 % of {} mm/s²",
+            l.acceleration_mm_s2
+        ));
         for share in [0.25, 0.5, 1.0] {
             w.out_and_back(i, d, l.velocity_mm_s, share * l.acceleration_mm_s2);
         }
-        w.parts.push(format!("{name} ringing moves: t = {t0:.1}–{:.1} s", w.t_s));
+        w.parts
+            .push(format!("{name} ringing moves: t = {t0:.1}–{:.1} s", w.t_s));
         // Part 3: slow reversals.
         let t0 = w.t_s;
         let a_slow = (0.25 * l.acceleration_mm_s2).min(1000.0);
         w.set_accel(a_slow);
-        w.comment(&format!("{name}: slow reversals at 2 and 5 mm/s over 10 mm (friction)"));
+        w.comment(&format!(
+            "{name}: slow reversals at 2 and 5 mm/s over 10 mm (friction)"
+        ));
         let start = w.pos[i];
         for v in [2.0f64, 5.0] {
             let v = v.min(l.velocity_mm_s);
@@ -257,7 +268,8 @@ pub fn calibration_program(profile: &Profile, o: &GenOptions) -> Result<String, 
             }
         }
         w.dwell(0.6);
-        w.parts.push(format!("{name} slow reversals: t = {t0:.1}–{:.1} s", w.t_s));
+        w.parts
+            .push(format!("{name} slow reversals: t = {t0:.1}–{:.1} s", w.t_s));
         // Part 4: ringing moves across the travel range.
         let t0 = w.t_s;
         for frac in [0.25, 0.75] {
@@ -276,10 +288,19 @@ pub fn calibration_program(profile: &Profile, o: &GenOptions) -> Result<String, 
         let t = (centre[i] - w.pos[i]).abs() / travel_v + travel_v / travel_a;
         w.move_to(i, centre[i], travel_v, t);
         w.dwell(1.0);
-        w.parts.push(format!("{name} ringing moves across the travel range: t = {t0:.1}–{:.1} s", w.t_s));
+        w.parts.push(format!(
+            "{name} ringing moves across the travel range: t = {t0:.1}–{:.1} s",
+            w.t_s
+        ));
     }
     w.comment("park at the middle of the travel range");
-    let _ = writeln!(w.text, "G1 X{:.4} Y{:.4} F{:.0}", centre[0], centre[1], travel_v * 60.0);
+    let _ = writeln!(
+        w.text,
+        "G1 X{:.4} Y{:.4} F{:.0}",
+        centre[0],
+        centre[1],
+        travel_v * 60.0
+    );
     let mut head = String::new();
     let _ = writeln!(
         head,
@@ -287,7 +308,9 @@ pub fn calibration_program(profile: &Profile, o: &GenOptions) -> Result<String, 
         env!("CARGO_PKG_VERSION"),
         profile.name
     );
-    head.push_str("; Record the tool head's accelerometer from before the first move to after the last,\n");
+    head.push_str(
+        "; Record the tool head's accelerometer from before the first move to after the last,\n",
+    );
     head.push_str("; then run `hfbf-gcode calibrate fit --recording R.csv --gcode THIS.gcode --profile P.json`.\n");
     head.push_str("; Parts (times from the park at the start, approximate):\n");
     for p in &w.parts {

@@ -6,6 +6,8 @@
 //! command and measured channel on one uniform clock → initial guess from the measured
 //! frequency response (H1, Welch) → time-domain output-error fit ([`fit`]) → report.
 
+pub mod data;
 pub mod fit;
 pub mod gen;
+pub mod run;
 pub mod spectrum;

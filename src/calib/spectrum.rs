@@ -161,7 +161,8 @@ pub fn half_power_damping(freq_hz: &[f64], psd: &[f64], i_peak: usize) -> Option
     let mut lo = None;
     for i in (0..i_peak).rev() {
         if psd[i] <= half {
-            let f = freq_hz[i] + (half - psd[i]) / (psd[i + 1] - psd[i]) * (freq_hz[i + 1] - freq_hz[i]);
+            let f = freq_hz[i]
+                + (half - psd[i]) / (psd[i + 1] - psd[i]) * (freq_hz[i + 1] - freq_hz[i]);
             lo = Some(f);
             break;
         }
@@ -205,7 +206,10 @@ mod tests {
     fn kaiser_matches_numpy() {
         // I0(β·√(1 − r²))/I0(β): I0(6) = 67.2344, I0(6·√0.75) = 32.4716
         let w = kaiser(5, 6.0);
-        for (a, b) in w.iter().zip([0.014_872_9, 0.482_955_6, 1.0, 0.482_955_6, 0.014_872_9]) {
+        for (a, b) in w
+            .iter()
+            .zip([0.014_872_9, 0.482_955_6, 1.0, 0.482_955_6, 0.014_872_9])
+        {
             assert!((a - b).abs() < 1e-5, "{a} {b}");
         }
     }

@@ -1,6 +1,7 @@
 //! The command line: clap definitions, turning arguments into validated settings, one
 //! file per subcommand. The only module that prints.
 
+mod calibrate;
 mod check;
 mod output;
 mod paper;
@@ -44,6 +45,9 @@ enum Command {
     Verify(verify::VerifyArgs),
     /// The paper's Section IV case study: standard vs hybrid FBF.
     Paper(paper::PaperArgs),
+    /// Calibration: `calibrate gen` writes the motion program, `calibrate fit` identifies
+    /// each axis from an accelerometer recording of it.
+    Calibrate(calibrate::CalibrateArgs),
 }
 
 /// Parses the process arguments, runs, and maps the outcome to an exit code.
@@ -87,5 +91,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Track(args)) => track::run(args),
         Some(Command::Verify(args)) => verify::run(args),
         Some(Command::Paper(args)) => paper::run(args),
+        Some(Command::Calibrate(args)) => calibrate::run(args),
     }
 }

@@ -4,6 +4,7 @@
 //! Writers take any `io::Write`; where the bytes end up (and that they appear only when
 //! complete) is the caller's business.
 
+pub mod calib_html;
 pub mod html;
 pub mod plot;
 pub mod sim;

@@ -1,0 +1,547 @@
+//! Calibration inputs on one uniform clock: CONTRACTS §4 recordings, and Klipper's raw
+//! accelerometer files with the command rebuilt (Klipper's `TEST_RESONANCES` motion, or a
+//! printed G-code file's planned motion), the clock offset and the sensor's orientation
+//! found from the data.
+
+// Loops run over several sample arrays at once; an index reads best there.
+#![allow(clippy::needless_range_loop)]
+
+use std::io::BufRead;
+use std::path::Path;
+
+use nalgebra::{Matrix3, Vector3};
+
+use super::fit::{AxisData, Channel};
+use crate::io::recording::{RecordingError, RecordingReader};
+
+/// Why calibration data cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    /// The recording is malformed.
+    #[error(transparent)]
+    Recording(#[from] RecordingError),
+    /// The data cannot identify the axis; says what is missing.
+    #[error("{0}")]
+    Unusable(String),
+}
+
+/// The two kinds of input file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    /// CONTRACTS §4.
+    Native,
+    /// Klipper's `#time,accel_x,accel_y,accel_z`.
+    KlipperRaw,
+}
+
+/// Which format a file is (by its first line).
+pub fn detect(path: &Path) -> Result<Format, DataError> {
+    let f = std::fs::File::open(path).map_err(|source| RecordingError::Io {
+        file: path.display().to_string(),
+        source,
+    })?;
+    let mut first = String::new();
+    std::io::BufReader::new(f)
+        .read_line(&mut first)
+        .map_err(|source| RecordingError::Io {
+            file: path.display().to_string(),
+            source,
+        })?;
+    let h: String = first.chars().filter(|c| !c.is_whitespace()).collect();
+    Ok(if h.starts_with("#time,accel_x,accel_y,accel_z") {
+        Format::KlipperRaw
+    } else {
+        Format::Native
+    })
+}
+
+/// Linear interpolation of `(t, v)` rows onto `t0 + k·ts`.
+fn resample(t: &[f64], v: &[f64], t0: f64, ts: f64, n: usize) -> Vec<f64> {
+    let mut out = Vec::with_capacity(n);
+    let mut j = 0;
+    for k in 0..n {
+        let tk = t0 + k as f64 * ts;
+        while j + 2 < t.len() && t[j + 1] < tk {
+            j += 1;
+        }
+        let (ta, tb) = (t[j], t[j + 1]);
+        let f = ((tk - ta) / (tb - ta)).clamp(0.0, 1.0);
+        out.push(v[j] + (v[j + 1] - v[j]) * f);
+    }
+    out
+}
+
+/// The uniform clock of sample times `t`: (t0, ts, n, rms jitter in s).
+fn clock(t: &[f64]) -> (f64, f64, usize, f64) {
+    let n = t.len();
+    let ts = (t[n - 1] - t[0]) / (n - 1) as f64;
+    let jitter = (t
+        .iter()
+        .enumerate()
+        .map(|(k, &tk)| (tk - t[0] - k as f64 * ts).powi(2))
+        .sum::<f64>()
+        / n as f64)
+        .sqrt();
+    (t[0], ts, n, jitter)
+}
+
+/// Facts about the clock of a recording.
+#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+pub struct ClockInfo {
+    /// Time of the first sample (s, the file's clock).
+    pub t_start_s: f64,
+    /// Mean sample rate (Hz).
+    pub sample_rate_hz: f64,
+    /// RMS deviation of the sample times from a uniform clock (s).
+    pub jitter_rms_s: f64,
+    /// Command clock relative to the recording's (s): the command's t = 0 is at this time
+    /// of the recording (0 for §4 recordings, whose columns share a clock).
+    pub offset_s: f64,
+}
+
+fn check_clipping(name: &str, v: &[f64]) -> Result<(), DataError> {
+    let max = v.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+    if max == 0.0 {
+        return Ok(());
+    }
+    let at = v.iter().filter(|x| x.abs() >= max * (1.0 - 1e-9)).count();
+    if at > 10 && at * 2000 > v.len() {
+        return Err(DataError::Unusable(format!(
+            "{name}: the sensor is clipped: {at} samples sit at ±{max:.0} mm/s², its full range; \
+             lower the test acceleration (accel_per_hz) or raise the accelerometer's range"
+        )));
+    }
+    Ok(())
+}
+
+/// Axes of a §4 recording, each with its command and its measured channel (acceleration
+/// when both are present). `only` restricts to one axis.
+pub fn native_axes(
+    path: &Path,
+    only: Option<usize>,
+) -> Result<(Vec<(usize, AxisData)>, ClockInfo), DataError> {
+    let mut r = RecordingReader::open(path)?;
+    let c = r.channels;
+    let mut t = Vec::new();
+    let mut rows = Vec::new();
+    while let Some(row) = r.next_row()? {
+        t.push(row.t_s);
+        rows.push(row);
+    }
+    let file = path.display();
+    if t.len() < 200 {
+        return Err(DataError::Unusable(format!(
+            "{file}: {} samples: a calibration needs at least a second of data",
+            t.len()
+        )));
+    }
+    let (t0, ts, n, jitter) = clock(&t);
+    let info = ClockInfo {
+        t_start_s: t0,
+        sample_rate_hz: 1.0 / ts,
+        jitter_rms_s: jitter,
+        offset_s: 0.0,
+    };
+    if (n as f64 - 1.0) * ts < 1.0 {
+        return Err(DataError::Unusable(format!(
+            "{file}: {:.2} s of data: a calibration needs at least a second",
+            (n as f64 - 1.0) * ts
+        )));
+    }
+    let mut out = Vec::new();
+    let mut reasons = Vec::new();
+    for a in 0..2 {
+        if only.is_some_and(|o| o != a) {
+            continue;
+        }
+        let name = ["x", "y"][a];
+        if !c.cmd[a] || !(c.acc[a] || c.pos[a]) {
+            reasons.push(format!(
+                "axis {name}: needs cmd_{name} and acc_{name} (or pos_{name})"
+            ));
+            continue;
+        }
+        let cmd: Vec<f64> = rows.iter().map(|r| r.cmd[a]).collect();
+        let lo = cmd.iter().cloned().fold(f64::INFINITY, f64::min);
+        let hi = cmd.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        if hi - lo < 1e-3 {
+            reasons.push(format!(
+                "axis {name}: cmd_{name} does not move (range {:.4} mm): no motion to identify it from — a recording of the other axis?",
+                hi - lo
+            ));
+            continue;
+        }
+        let (channel, meas): (Channel, Vec<f64>) = if c.acc[a] {
+            (Channel::Acc, rows.iter().map(|r| r.acc[a]).collect())
+        } else {
+            (Channel::Pos, rows.iter().map(|r| r.pos[a]).collect())
+        };
+        if channel == Channel::Acc {
+            check_clipping(&format!("{file}: acc_{name}"), &meas)?;
+        }
+        out.push((
+            a,
+            AxisData {
+                ts_s: ts,
+                t0_s: t0,
+                cmd_mm: resample(&t, &cmd, t0, ts, n),
+                meas: resample(&t, &meas, t0, ts, n),
+                channel,
+            },
+        ));
+    }
+    if out.is_empty() {
+        return Err(DataError::Unusable(format!(
+            "{file}: nothing to identify: {}",
+            reasons.join("; ")
+        )));
+    }
+    Ok((out, info))
+}
+
+/// A Klipper raw accelerometer file.
+#[derive(Debug, Clone)]
+pub struct KlipperRaw {
+    /// Host clock (s).
+    pub t_s: Vec<f64>,
+    /// Sensor axes, gravity included (mm/s²).
+    pub acc: Vec<[f64; 3]>,
+}
+
+/// Reads a Klipper raw accelerometer file (`#time,accel_x,accel_y,accel_z`, `%.6f` rows).
+pub fn read_klipper_raw(path: &Path) -> Result<KlipperRaw, DataError> {
+    let file = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|source| RecordingError::Io {
+        file: file.clone(),
+        source,
+    })?;
+    let mut t_s = Vec::new();
+    let mut acc = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let line_no = i as u64 + 1;
+        let l = line.trim();
+        if l.is_empty() || l.starts_with('#') {
+            continue;
+        }
+        let mut v = [0.0; 4];
+        let mut fields = l.split(',');
+        for (k, slot) in v.iter_mut().enumerate() {
+            let f = fields.next().ok_or_else(|| RecordingError::At {
+                file: file.clone(),
+                line: line_no,
+                column: Some(k as u64 + 1),
+                message: "expected 4 fields: time,accel_x,accel_y,accel_z".into(),
+            })?;
+            *slot = f
+                .trim()
+                .parse::<f64>()
+                .ok()
+                .filter(|x| x.is_finite())
+                .ok_or_else(|| RecordingError::At {
+                    file: file.clone(),
+                    line: line_no,
+                    column: Some(k as u64 + 1),
+                    message: format!("not a number: {:?}", f.trim()),
+                })?;
+        }
+        if t_s.last().is_some_and(|&p| v[0] <= p) {
+            return Err(RecordingError::At {
+                file: file.clone(),
+                line: line_no,
+                column: Some(1),
+                message: format!("time {} does not increase", v[0]),
+            }
+            .into());
+        }
+        t_s.push(v[0]);
+        acc.push([v[1], v[2], v[3]]);
+    }
+    if t_s.len() < 200 || t_s[t_s.len() - 1] - t_s[0] < 1.0 {
+        return Err(DataError::Unusable(format!(
+            "{file}: {} samples over {:.2} s: a calibration needs at least a second of data",
+            t_s.len(),
+            t_s.last().map_or(0.0, |l| l - t_s[0])
+        )));
+    }
+    Ok(KlipperRaw { t_s, acc })
+}
+
+/// The sensor's orientation found from the data.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct Orientation {
+    /// Gravity's direction in sensor axes (unit vector, pointing up as the sensor reads
+    /// it at rest) and its magnitude (mm/s²).
+    pub gravity_dir: [f64; 3],
+    /// mm/s².
+    pub gravity_mm_s2: f64,
+    /// The printer axis that moved, in sensor axes (unit vector; its sign from the fit).
+    pub axis_dir: [f64; 3],
+    /// Share of the dynamic signal's variance along `axis_dir` (%).
+    pub axis_variance_pct: f64,
+}
+
+/// Uniform resampling of a raw file and its projection on the direction that moved most
+/// (the tested axis), perpendicular to gravity.
+pub fn klipper_projection(
+    raw: &KlipperRaw,
+) -> Result<(Vec<f64>, ClockInfo, Orientation), DataError> {
+    let (t0, ts, n, jitter) = clock(&raw.t_s);
+    let ch: Vec<Vec<f64>> = (0..3)
+        .map(|k| {
+            let v: Vec<f64> = raw.acc.iter().map(|a| a[k]).collect();
+            resample(&raw.t_s, &v, t0, ts, n)
+        })
+        .collect();
+    for (k, c) in ch.iter().enumerate() {
+        check_clipping(&format!("accel_{}", ["x", "y", "z"][k]), c)?;
+    }
+    let mean = Vector3::from_fn(|k, _| ch[k].iter().sum::<f64>() / n as f64);
+    let g = mean.norm();
+    let gdir = if g > 0.0 { mean / g } else { Vector3::z() };
+    let mut cov = Matrix3::zeros();
+    for i in 0..n {
+        let d = Vector3::new(ch[0][i] - mean[0], ch[1][i] - mean[1], ch[2][i] - mean[2]);
+        cov += d * d.transpose();
+    }
+    cov /= n as f64;
+    let p = Matrix3::identity() - gdir * gdir.transpose();
+    let eig = (p * cov * p).symmetric_eigen();
+    let (imax, _) = eig
+        .eigenvalues
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(b.1))
+        .unwrap();
+    let dir: Vector3<f64> = eig.eigenvectors.column(imax).into();
+    let total = cov.trace();
+    if total <= 0.0 {
+        return Err(DataError::Unusable(
+            "the accelerometer saw no motion: a file with no motion cannot identify an axis".into(),
+        ));
+    }
+    let along = (dir.transpose() * cov * dir)[0];
+    let proj: Vec<f64> = (0..n)
+        .map(|i| dir[0] * ch[0][i] + dir[1] * ch[1][i] + dir[2] * ch[2][i])
+        .collect();
+    Ok((
+        proj,
+        ClockInfo {
+            t_start_s: t0,
+            sample_rate_hz: 1.0 / ts,
+            jitter_rms_s: jitter,
+            offset_s: 0.0,
+        },
+        Orientation {
+            gravity_dir: [gdir[0], gdir[1], gdir[2]],
+            gravity_mm_s2: g,
+            axis_dir: [dir[0], dir[1], dir[2]],
+            axis_variance_pct: 100.0 * along / total,
+        },
+    ))
+}
+
+/// Parameters of Klipper's `TEST_RESONANCES` motion (today's Klipper defaults).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KlipperTest {
+    /// `FREQ_START` (Hz).
+    pub freq_start_hz: f64,
+    /// `FREQ_END` (Hz).
+    pub freq_end_hz: f64,
+    /// `ACCEL_PER_HZ` (mm/s² per Hz).
+    pub accel_per_hz: f64,
+    /// `HZ_PER_SEC`.
+    pub hz_per_s: f64,
+    /// `SWEEPING_ACCEL` (mm/s²; the slow sweep superposed on the pulses).
+    pub sweeping_accel_mm_s2: f64,
+    /// `SWEEPING_PERIOD` (s; 0 = the plain pulse test of older Klipper).
+    pub sweeping_period_s: f64,
+    /// The printer's `max_accel`, used for the final stop (mm/s²).
+    pub max_accel_mm_s2: f64,
+}
+
+impl Default for KlipperTest {
+    fn default() -> KlipperTest {
+        KlipperTest {
+            freq_start_hz: 5.0,
+            freq_end_hz: 135.0,
+            accel_per_hz: 60.0,
+            hz_per_s: 1.0,
+            sweeping_accel_mm_s2: 400.0,
+            sweeping_period_s: 1.2,
+            max_accel_mm_s2: 5000.0,
+        }
+    }
+}
+
+/// Klipper's test motion as constant-acceleration pieces `(end time s, accel mm/s²)`:
+/// its pulse generator (a square wave of acceleration, the frequency rising by `hz_per_s`)
+/// with the sweeping variant's slow ±`sweeping_accel` square wave added, then the stop.
+pub fn klipper_test_pieces(p: &KlipperTest) -> Vec<(f64, f64)> {
+    let mut pulses = Vec::new();
+    let (mut f, mut sign, mut time) = (p.freq_start_hz, 1.0, 0.0);
+    while f <= p.freq_end_hz + 1e-6 {
+        let t_seg = 0.25 / f;
+        let a = p.accel_per_hz * f;
+        time += t_seg;
+        pulses.push((time, sign * a));
+        time += t_seg;
+        pulses.push((time, -sign * a));
+        f += 2.0 * t_seg * p.hz_per_s;
+        sign = -sign;
+    }
+    let mut out = Vec::new();
+    let mut fraction = std::f64::consts::SQRT_2 * 0.125;
+    let (mut t_rem, sweep) = if p.sweeping_period_s > 0.0 {
+        (p.sweeping_period_s * fraction, p.sweeping_accel_mm_s2)
+    } else {
+        (f64::INFINITY, 0.0)
+    };
+    fraction += 0.25;
+    let (mut last_t, mut sig) = (0.0, 1.0);
+    for (next_t, a) in pulses {
+        let mut t_seg = next_t - last_t;
+        while t_rem <= t_seg {
+            last_t += t_rem;
+            out.push((last_t, a + sweep * sig));
+            t_seg -= t_rem;
+            t_rem = p.sweeping_period_s * fraction;
+            fraction = 0.5;
+            sig = -sig;
+        }
+        t_rem -= t_seg;
+        out.push((next_t, a + sweep * sig));
+        last_t = next_t;
+    }
+    // Klipper stops with the printer's max_accel, continuing in the direction of motion.
+    let v: f64 = {
+        let mut v = 0.0;
+        let mut t = 0.0;
+        for &(nt, a) in &out {
+            v += a * (nt - t);
+            t = nt;
+        }
+        v
+    };
+    if v.abs() > 1e-9 {
+        let t_stop = v.abs() / p.max_accel_mm_s2;
+        out.push((last_t + t_stop, -v.signum() * p.max_accel_mm_s2));
+    }
+    out
+}
+
+/// Samples a piecewise-constant acceleration program (starting at rest at 0 at t = 0):
+/// positions (mm) at `t_first + k·ts`, k < n (rest before the start and after the end).
+pub fn sample_pieces(pieces: &[(f64, f64)], t_first: f64, ts: f64, n: usize) -> Vec<f64> {
+    let mut out = Vec::with_capacity(n);
+    let (mut j, mut t_j, mut x_j, mut v_j) = (0usize, 0.0f64, 0.0f64, 0.0f64);
+    for k in 0..n {
+        let t = t_first + k as f64 * ts;
+        if t <= 0.0 {
+            out.push(0.0);
+            continue;
+        }
+        while j < pieces.len() && pieces[j].0 <= t {
+            let dt = pieces[j].0 - t_j;
+            let a = pieces[j].1;
+            x_j += v_j * dt + 0.5 * a * dt * dt;
+            v_j += a * dt;
+            t_j = pieces[j].0;
+            j += 1;
+        }
+        let (a, v) = if j < pieces.len() {
+            (pieces[j].1, v_j)
+        } else {
+            (0.0, 0.0)
+        };
+        let dt = t - t_j;
+        out.push(x_j + v * dt + 0.5 * a * dt * dt);
+    }
+    out
+}
+
+/// Duration of a piece program (s).
+pub fn pieces_duration_s(pieces: &[(f64, f64)]) -> f64 {
+    pieces.last().map_or(0.0, |p| p.0)
+}
+
+/// Aligns a command (positions at the measurement's rate, starting at the command's own
+/// t = 0) with a measured acceleration: the lag of the largest |cross-correlation| of the
+/// commanded and measured accelerations, refined to a fraction of a sample. Returns the
+/// command resampled on the measurement's samples and the lag (s; command t = 0 at
+/// measurement time lag) and the correlation's sign.
+pub fn align(cmd: &[f64], meas: &[f64], ts: f64) -> Option<(Vec<f64>, f64, f64)> {
+    use rustfft::num_complex::Complex64;
+    use rustfft::FftPlanner;
+    let n = meas.len();
+    let acc: Vec<f64> = (0..cmd.len())
+        .map(|i| {
+            if i == 0 || i + 1 >= cmd.len() {
+                0.0
+            } else {
+                cmd[i + 1] - 2.0 * cmd[i] + cmd[i - 1]
+            }
+        })
+        .collect();
+    let mean_m = meas.iter().sum::<f64>() / n as f64;
+    let len = (n + acc.len()).next_power_of_two();
+    let mut a: Vec<Complex64> = (0..len)
+        .map(|i| Complex64::new(if i < n { meas[i] - mean_m } else { 0.0 }, 0.0))
+        .collect();
+    let mut b: Vec<Complex64> = (0..len)
+        .map(|i| Complex64::new(if i < acc.len() { acc[i] } else { 0.0 }, 0.0))
+        .collect();
+    let mut planner = FftPlanner::<f64>::new();
+    planner.plan_fft_forward(len).process(&mut a);
+    planner.plan_fft_forward(len).process(&mut b);
+    for (x, y) in a.iter_mut().zip(&b) {
+        *x *= y.conj();
+    }
+    planner.plan_fft_inverse(len).process(&mut a);
+    // corr[L] = Σ meas[i + L]·acc[i]: the command starts L samples into the recording.
+    let max_lag = n.saturating_sub(1);
+    let min_lag = -(acc.len() as i64 - 1);
+    let at = |l: i64| -> f64 {
+        let idx = if l >= 0 {
+            l as usize
+        } else {
+            (len as i64 + l) as usize
+        };
+        a[idx].re
+    };
+    let mut best = (0i64, 0.0f64);
+    for l in min_lag..=max_lag as i64 {
+        let c = at(l);
+        if c.abs() > best.1.abs() {
+            best = (l, c);
+        }
+    }
+    if best.1 == 0.0 {
+        return None;
+    }
+    let (l, c0) = best;
+    let (cm, cp) = (at(l - 1), at(l + 1));
+    let denom = cm - 2.0 * c0 + cp;
+    let frac = if denom != 0.0 {
+        (0.5 * (cm - cp) / denom).clamp(-0.5, 0.5)
+    } else {
+        0.0
+    };
+    let lag = (l as f64 + frac) * ts;
+    // The command at the measurement's sample times.
+    let last = *cmd.last()?;
+    let out: Vec<f64> = (0..n)
+        .map(|k| {
+            let x = k as f64 - (l as f64 + frac);
+            if x <= 0.0 {
+                cmd[0]
+            } else if x >= (cmd.len() - 1) as f64 {
+                last
+            } else {
+                let i = x.floor() as usize;
+                let f = x - i as f64;
+                cmd[i] + (cmd[i + 1] - cmd[i]) * f
+            }
+        })
+        .collect();
+    Some((out, lag, c0.signum()))
+}

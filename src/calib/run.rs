@@ -1,0 +1,413 @@
+//! `calibrate fit` as a library call: read the recording, rebuild or take the command,
+//! identify every recorded axis, and gather what the report shows.
+
+use std::path::Path;
+
+use rustfft::num_complex::Complex64;
+use serde::Serialize;
+
+use super::data::{self, ClockInfo, DataError, Format, KlipperTest, Orientation};
+use super::fit::{self, AxisData, AxisFit, Channel};
+use super::spectrum;
+use crate::plan::{self, PlanError, Sample};
+use crate::profile::Profile;
+
+/// Where the command comes from for a Klipper raw file.
+#[derive(Debug, Clone)]
+pub enum CommandSource {
+    /// Klipper's `TEST_RESONANCES` motion with these parameters.
+    KlipperTest(KlipperTest),
+    /// The planned motion of this G-code (bytes) with the profile.
+    Gcode(Vec<u8>),
+}
+
+/// Settings of a fit.
+#[derive(Debug, Clone)]
+pub struct FitOptions {
+    /// Only this axis (0 = x, 1 = y); required for a Klipper raw file unless its name says.
+    pub axis: Option<usize>,
+    /// For Klipper raw files.
+    pub command: CommandSource,
+}
+
+/// One point of the frequency response.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct FrfPoint {
+    /// Hz.
+    pub frequency_hz: f64,
+    /// Measured |H1| and phase (degrees).
+    pub gain: f64,
+    /// Degrees.
+    pub phase_deg: f64,
+    /// Coherence.
+    pub coherence: f64,
+    /// The fitted model's gain and phase.
+    pub model_gain: f64,
+    /// Degrees.
+    pub model_phase_deg: f64,
+}
+
+/// Everything known about one identified axis.
+#[derive(Debug, Clone, Serialize)]
+pub struct AxisReport {
+    /// `"x"` or `"y"`.
+    pub axis: &'static str,
+    /// `"acc"` or `"pos"`.
+    pub channel: &'static str,
+    /// Natural frequency (Hz) and standard error.
+    pub frequency_hz: f64,
+    /// Hz.
+    pub frequency_se_hz: f64,
+    /// Damping ratio and standard error.
+    pub damping_ratio: f64,
+    /// See `damping_ratio`.
+    pub damping_ratio_se: f64,
+    /// Approximate 95 % intervals (±1.96 SE).
+    pub frequency_interval_hz: [f64; 2],
+    /// See `frequency_interval_hz`.
+    pub damping_ratio_interval: [f64; 2],
+    /// Residual RMS (channel units).
+    pub residual_rms: f64,
+    /// %.
+    pub variance_accounted_pct: f64,
+    /// How the values were obtained.
+    pub method: String,
+    /// The whole fit (friction, sensor gain and bias, iterations).
+    pub fit: AxisFit,
+    /// Coulomb friction with BASE's mass (mN).
+    pub friction_mn: f64,
+    /// Damping and stiffness with BASE's mass.
+    pub damping_kg_s: f64,
+    /// kg/s².
+    pub stiffness_kg_s2: f64,
+    /// Klipper's method on the same data: the peak of its PSD (Hz).
+    pub klipper_psd_peak_hz: Option<f64>,
+    /// The usual damping estimate from that PSD's half-power bandwidth.
+    pub half_power_damping_ratio: Option<f64>,
+    /// Band the command excited (Hz).
+    pub excited_band_hz: [f64; 2],
+    /// Clock of the recording and the command's offset on it.
+    pub clock: ClockInfo,
+    /// The sensor's orientation (Klipper raw files).
+    pub orientation: Option<Orientation>,
+    /// What the command was.
+    pub command: String,
+    /// What the data cannot determine.
+    pub undetermined: Vec<String>,
+    /// Measured and model frequency response over the excited band.
+    pub frequency_response: Vec<FrfPoint>,
+    /// Klipper's PSD of the measured channel (Hz, value) up to 200 Hz.
+    pub psd: Vec<[f64; 2]>,
+    /// Residual over time, decimated to at most 2000 points (s, value).
+    pub residual: Vec<[f64; 2]>,
+}
+
+/// The fit of a whole recording.
+#[derive(Debug, Clone, Serialize)]
+pub struct FitReport {
+    /// The recording.
+    pub recording: String,
+    /// `"native"` or `"klipper_raw"`.
+    pub format: &'static str,
+    /// Per axis.
+    pub axes: Vec<AxisReport>,
+    /// Axes the recording has but that could not be identified (why).
+    pub skipped: Vec<String>,
+}
+
+/// The axis a Klipper raw file's name says (`raw_data_x_…`, `raw_data_y_…`).
+pub fn axis_from_name(path: &Path) -> Option<usize> {
+    let n = path.file_name()?.to_string_lossy().to_lowercase();
+    if n.starts_with("raw_data_x") {
+        Some(0)
+    } else if n.starts_with("raw_data_y") {
+        Some(1)
+    } else {
+        None
+    }
+}
+
+/// Why a fit fails.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// Input data.
+    #[error(transparent)]
+    Data(#[from] DataError),
+    /// The printed G-code.
+    #[error(transparent)]
+    Plan(#[from] PlanError),
+    /// The data cannot identify the axis.
+    #[error("{0}")]
+    Unidentifiable(String),
+}
+
+/// Fits every axis of `path`.
+pub fn fit_recording(
+    path: &Path,
+    profile: &Profile,
+    o: &FitOptions,
+) -> Result<FitReport, RunError> {
+    let format = data::detect(path)?;
+    let mut axes = Vec::new();
+    let mut skipped = Vec::new();
+    match format {
+        Format::Native => {
+            let (list, clock) = data::native_axes(path, o.axis)?;
+            let mut errors = Vec::new();
+            for (a, d) in list {
+                let cmd = "the recording's cmd column".to_string();
+                match identify(a, d, profile, clock, None, cmd) {
+                    Ok(r) => axes.push(r),
+                    // Without --axis, an axis that only moved to park is left out.
+                    Err(e) if o.axis.is_none() => errors.push(e.to_string()),
+                    Err(e) => return Err(e),
+                }
+            }
+            if axes.is_empty() {
+                return Err(RunError::Unidentifiable(errors.join("; ")));
+            }
+            skipped = errors;
+        }
+        Format::KlipperRaw => {
+            let Some(a) = o.axis.or_else(|| axis_from_name(path)) else {
+                return Err(RunError::Unidentifiable(format!(
+                    "{}: a Klipper raw file does not say which axis moved: give --axis x or --axis y (or name it raw_data_x_….csv)",
+                    path.display()
+                )));
+            };
+            let raw = data::read_klipper_raw(path)?;
+            let (meas, mut clock, orient) = data::klipper_projection(&raw)?;
+            let ts = 1.0 / clock.sample_rate_hz;
+            let (cmd_own, describe, pieces) = match &o.command {
+                CommandSource::KlipperTest(k) => {
+                    let pieces = data::klipper_test_pieces(k);
+                    let n = (data::pieces_duration_s(&pieces) / ts).ceil() as usize + 2;
+                    (
+                        data::sample_pieces(&pieces, 0.0, ts, n),
+                        format!(
+                            "Klipper's TEST_RESONANCES motion rebuilt: {}–{} Hz, {} mm/s² per Hz, {} Hz/s, sweeping {} mm/s² every {} s",
+                            k.freq_start_hz, k.freq_end_hz, k.accel_per_hz, k.hz_per_s, k.sweeping_accel_mm_s2, k.sweeping_period_s
+                        ),
+                        Some(pieces),
+                    )
+                }
+                CommandSource::Gcode(bytes) => {
+                    let mut p = profile.clone();
+                    p.sample_time_s = ts;
+                    let mut pos = Vec::new();
+                    plan::plan_reader(&bytes[..], &p, |s: &Sample| -> Result<(), PlanError> {
+                        pos.push(s.pos[a]);
+                        Ok(())
+                    })?;
+                    let first = pos.first().copied().unwrap_or(0.0);
+                    (
+                        pos.iter().map(|x| x - first).collect(),
+                        "the printed G-code's planned motion".to_string(),
+                        None,
+                    )
+                }
+            };
+            let (mut cmd, lag, sign) = data::align(&cmd_own, &meas, ts).ok_or_else(|| {
+                RunError::Unidentifiable(
+                    "the command and the recording do not correlate: no motion in the recording?"
+                        .into(),
+                )
+            })?;
+            if let Some(pieces) = &pieces {
+                // Exact samples of the rebuilt motion at the measurement's instants.
+                cmd = data::sample_pieces(pieces, -lag, ts, meas.len());
+            }
+            let meas: Vec<f64> = meas.iter().map(|m| sign * m).collect();
+            let mut orient = orient;
+            if sign < 0.0 {
+                orient.axis_dir = orient.axis_dir.map(|v| -v);
+            }
+            clock.offset_s = clock.t_start_s + lag;
+            let d = AxisData {
+                ts_s: ts,
+                t0_s: clock.t_start_s,
+                cmd_mm: cmd,
+                meas,
+                channel: Channel::Acc,
+            };
+            axes.push(identify(a, d, profile, clock, Some(orient), describe)?);
+        }
+    }
+    Ok(FitReport {
+        recording: path.display().to_string(),
+        format: match format {
+            Format::Native => "native",
+            Format::KlipperRaw => "klipper_raw",
+        },
+        axes,
+        skipped,
+    })
+}
+
+fn model_h(f_hz: f64, fn_hz: f64, zeta: f64, gain: f64) -> Complex64 {
+    let s = Complex64::new(0.0, std::f64::consts::TAU * f_hz);
+    let w = std::f64::consts::TAU * fn_hz;
+    let num = Complex64::new(w * w, 0.0) + s * (2.0 * zeta * w);
+    let den = s * s + s * (2.0 * zeta * w) + w * w;
+    num / den * gain
+}
+
+fn identify(
+    a: usize,
+    d: AxisData,
+    profile: &Profile,
+    clock: ClockInfo,
+    orientation: Option<Orientation>,
+    command: String,
+) -> Result<AxisReport, RunError> {
+    let name = ["x", "y"][a];
+    let s = fit::frequency_response(&d);
+    let Some((lo, hi)) = fit::excited_band(&s) else {
+        return Err(RunError::Unidentifiable(format!(
+            "axis {name}: the command does not move: no motion to identify the axis from"
+        )));
+    };
+    let Some((f0, z0)) = fit::initial_guess(&d) else {
+        return Err(RunError::Unidentifiable(format!(
+            "axis {name}: the measured response does not follow the command (coherence below 0.5 everywhere the command excites, {lo:.0}–{hi:.0} Hz): a recording of another axis, or of no motion?"
+        )));
+    };
+    let fit = fit::fit_axis(&d, f0, z0)
+        .map_err(|e| RunError::Unidentifiable(format!("axis {name}: {e}")))?;
+    let f = fit.frequency_hz;
+    // The resonance must lie where the command excites the axis, with a margin of a few
+    // half-power bandwidths, or the sweep did not reach it.
+    let bw = 2.0 * fit.damping_ratio * f;
+    if f + 2.0 * bw > hi || f - 2.0 * bw < lo {
+        return Err(RunError::Unidentifiable(format!(
+            "axis {name}: the command excites {lo:.0}–{hi:.0} Hz but the resonance found is at {f:.1} Hz: the sweep is too short to identify it — sweep to at least {:.0} Hz (and from at most {:.0} Hz)",
+            f + 3.0 * bw,
+            (f - 3.0 * bw).max(1.0)
+        )));
+    }
+    if fit.frequency_se_hz > 0.05 * f || fit.variance_accounted_pct < 50.0 {
+        return Err(RunError::Unidentifiable(format!(
+            "axis {name}: the data do not determine the axis (f = {f:.1} ± {:.1} Hz, {:.0} % of the variance accounted for)",
+            fit.frequency_se_hz, fit.variance_accounted_pct
+        )));
+    }
+    let m = profile.axes.motion(name).expect("x or y").model.mass_kg;
+    let w = std::f64::consts::TAU * f;
+    let mut undetermined = vec![format!(
+        "mass: {} data fix c/m and k/m only; mass_kg {m} is kept from the base profile",
+        d.channel.name()
+    )];
+    if d.channel == Channel::Acc {
+        undetermined.push(
+            "static offsets (cable stiffness, a constant force): an accelerometer does not see them".into(),
+        );
+    }
+    if fit.friction_per_mass_se_mm_s2 > 0.3 * fit.friction_per_mass_mm_s2.abs() {
+        undetermined.push(format!(
+            "friction: {:.0} ± {:.0} mN is not resolved by this motion",
+            fit.friction_per_mass_mm_s2 * m,
+            fit.friction_per_mass_se_mm_s2 * m
+        ));
+    }
+    let frequency_response = (0..s.freq_hz.len())
+        .filter(|&i| s.freq_hz[i] >= lo && s.freq_hz[i] <= hi)
+        .map(|i| {
+            let h = s.h1(i);
+            let hm = model_h(s.freq_hz[i], f, fit.damping_ratio, fit.sensor_gain);
+            FrfPoint {
+                frequency_hz: s.freq_hz[i],
+                gain: h.norm(),
+                phase_deg: h.arg().to_degrees(),
+                coherence: s.coherence(i),
+                model_gain: hm.norm(),
+                model_phase_deg: hm.arg().to_degrees(),
+            }
+        })
+        .collect();
+    let (kf, kp) = spectrum::klipper_psd(&d.meas, 1.0 / d.ts_s);
+    let kpeak = spectrum::peak(&kf, &kp, 5.0, 200.0);
+    let half = kpeak.and_then(|(_, _, i)| spectrum::half_power_damping(&kf, &kp, i));
+    let psd = kf
+        .iter()
+        .zip(&kp)
+        .filter(|(f, _)| **f <= 200.0)
+        .map(|(&f, &p)| [f, p])
+        .collect();
+    // Residual over time (decimated by taking the largest magnitude of each block).
+    let residual = {
+        let r = fit::residual(&d, &fit);
+        let step = r.len().div_ceil(2000).max(1);
+        r.chunks(step)
+            .enumerate()
+            .map(|(j, c)| {
+                let v = c
+                    .iter()
+                    .cloned()
+                    .fold(0.0f64, |m, x| if x.abs() > m.abs() { x } else { m });
+                [d.t0_s + (j * step) as f64 * d.ts_s, v]
+            })
+            .collect()
+    };
+    Ok(AxisReport {
+        axis: name,
+        channel: d.channel.name(),
+        frequency_hz: f,
+        frequency_se_hz: fit.frequency_se_hz,
+        damping_ratio: fit.damping_ratio,
+        damping_ratio_se: fit.damping_ratio_se,
+        frequency_interval_hz: [f - 1.96 * fit.frequency_se_hz, f + 1.96 * fit.frequency_se_hz],
+        damping_ratio_interval: [
+            fit.damping_ratio - 1.96 * fit.damping_ratio_se,
+            fit.damping_ratio + 1.96 * fit.damping_ratio_se,
+        ],
+        residual_rms: fit.residual_rms,
+        variance_accounted_pct: fit.variance_accounted_pct,
+        method: format!(
+            "time-domain output-error fit of the FOH-discretised axis to the measured {} (variable projection: Levenberg–Marquardt on f and ζ; sensor gain, sensor bias and Coulomb friction by least squares), started from the H1 frequency-response peak; command: {command}",
+            if d.channel == Channel::Acc { "acceleration" } else { "position" }
+        ),
+        friction_mn: fit.friction_per_mass_mm_s2 * m,
+        damping_kg_s: 2.0 * fit.damping_ratio * w * m,
+        stiffness_kg_s2: w * w * m,
+        fit,
+        klipper_psd_peak_hz: kpeak.map(|p| p.0),
+        half_power_damping_ratio: half,
+        excited_band_hz: [lo, hi],
+        clock,
+        orientation,
+        command,
+        undetermined,
+        frequency_response,
+        psd,
+        residual,
+    })
+}
+
+/// BASE's JSON with every identified axis' model replaced and a `calibration` block.
+pub fn fitted_profile(base: &serde_json::Value, report: &FitReport) -> serde_json::Value {
+    let mut v = base.clone();
+    let mut cal = serde_json::Map::new();
+    for a in &report.axes {
+        let m = &mut v["axes"][a.axis]["model"];
+        m["damping_kg_s"] = a.damping_kg_s.into();
+        m["stiffness_kg_s2"] = a.stiffness_kg_s2.into();
+        cal.insert(
+            a.axis.to_string(),
+            serde_json::json!({
+                "recording": report.recording,
+                "channel": a.channel,
+                "frequency_hz": a.frequency_hz,
+                "frequency_se_hz": a.frequency_se_hz,
+                "damping_ratio": a.damping_ratio,
+                "damping_ratio_se": a.damping_ratio_se,
+                "friction_mn": a.friction_mn,
+                "variance_accounted_pct": a.variance_accounted_pct,
+                "method": a.method,
+                "mass_kg": "kept from the base profile (acceleration data fix c/m and k/m only)",
+                "tool": format!("hfbf-gcode {} calibrate fit", env!("CARGO_PKG_VERSION")),
+            }),
+        );
+    }
+    v["calibration"] = serde_json::Value::Object(cal);
+    v
+}

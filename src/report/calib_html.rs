@@ -1,0 +1,271 @@
+//! The `calibrate fit --html` page: per axis the fitted values with their intervals, the
+//! measured and model frequency response (gain, phase, coherence), Klipper's PSD with its
+//! peak beside the fitted resonance, and the residual over time. Self-contained (inline
+//! SVG), readable offline.
+
+use plotters::prelude::*;
+
+use crate::calib::run::{AxisReport, FitReport};
+
+const BLUE: RGBColor = RGBColor(0x1f, 0x77, 0xb4);
+const RED: RGBColor = RGBColor(0xd6, 0x27, 0x28);
+const GREEN: RGBColor = RGBColor(0x2c, 0xa0, 0x2c);
+const ORANGE: RGBColor = RGBColor(0xff, 0x7f, 0x0e);
+
+struct Line<'a> {
+    label: &'a str,
+    points: Vec<(f64, f64)>,
+    color: RGBColor,
+}
+
+fn chart(
+    title: &str,
+    x_desc: &str,
+    y_desc: &str,
+    lines: &[Line],
+    vlines: &[(f64, &str, RGBColor)],
+) -> String {
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (900, 300)).into_drawing_area();
+        let _ = root.fill(&WHITE);
+        let pts = lines.iter().flat_map(|l| l.points.iter());
+        let (mut x0, mut x1, mut y0, mut y1) = (
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        );
+        for &(x, y) in pts {
+            if x.is_finite() && y.is_finite() {
+                x0 = x0.min(x);
+                x1 = x1.max(x);
+                y0 = y0.min(y);
+                y1 = y1.max(y);
+            }
+        }
+        if !x0.is_finite() {
+            return String::new();
+        }
+        if x1 <= x0 {
+            x1 = x0 + 1.0;
+        }
+        let pad = ((y1 - y0) * 0.05).max(1e-9);
+        let Ok(mut c) = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 18))
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(70)
+            .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
+        else {
+            return String::new();
+        };
+        let _ = c.configure_mesh().x_desc(x_desc).y_desc(y_desc).draw();
+        for l in lines {
+            let color = l.color;
+            if let Ok(s) = c.draw_series(LineSeries::new(
+                l.points.iter().cloned(),
+                color.stroke_width(2),
+            )) {
+                s.label(l.label)
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+            }
+        }
+        for &(x, label, color) in vlines {
+            if let Ok(s) = c.draw_series(LineSeries::new(
+                vec![(x, y0 - pad), (x, y1 + pad)],
+                color.stroke_width(1),
+            )) {
+                s.label(label)
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+            }
+        }
+        let _ = c
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw();
+        let _ = root.present();
+    }
+    svg
+}
+
+fn esc(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+}
+
+fn axis_section(a: &AxisReport) -> String {
+    let mut h = String::new();
+    h.push_str(&format!("<h2>Axis {}</h2>\n<table>\n", a.axis));
+    let row = |k: &str, v: String| format!("<tr><th>{k}</th><td>{v}</td></tr>\n");
+    h.push_str(&row(
+        "natural frequency",
+        format!(
+            "{:.3} Hz ± {:.3} (95 %: {:.3}–{:.3})",
+            a.frequency_hz,
+            a.frequency_se_hz,
+            a.frequency_interval_hz[0],
+            a.frequency_interval_hz[1]
+        ),
+    ));
+    h.push_str(&row(
+        "damping ratio",
+        format!(
+            "{:.4} ± {:.4} (95 %: {:.4}–{:.4})",
+            a.damping_ratio,
+            a.damping_ratio_se,
+            a.damping_ratio_interval[0],
+            a.damping_ratio_interval[1]
+        ),
+    ));
+    h.push_str(&row(
+        "with the base mass",
+        format!(
+            "c = {:.2} kg/s, k = {:.0} kg/s²; Coulomb friction {:.0} mN",
+            a.damping_kg_s, a.stiffness_kg_s2, a.friction_mn
+        ),
+    ));
+    h.push_str(&row(
+        "fit quality",
+        format!(
+            "{:.3} % of the variance accounted for, residual RMS {:.3} ({}), sensor gain {:.4}, bias {:.2}",
+            a.variance_accounted_pct, a.residual_rms, a.channel, a.fit.sensor_gain, a.fit.sensor_bias
+        ),
+    ));
+    h.push_str(&row(
+        "Klipper's method",
+        match (a.klipper_psd_peak_hz, a.half_power_damping_ratio) {
+            (Some(f), Some(z)) => format!("PSD peak {f:.1} Hz; half-power damping {z:.3}"),
+            (Some(f), None) => format!("PSD peak {f:.1} Hz"),
+            _ => "no peak".into(),
+        },
+    ));
+    h.push_str(&row(
+        "clock",
+        format!(
+            "starts at {:.6} s, {:.1} Hz, jitter {:.1} µs RMS; command t = 0 at {:.6} s",
+            a.clock.t_start_s,
+            a.clock.sample_rate_hz,
+            a.clock.jitter_rms_s * 1e6,
+            a.clock.offset_s
+        ),
+    ));
+    if let Some(o) = &a.orientation {
+        h.push_str(&row(
+            "sensor orientation",
+            format!(
+                "gravity along ({:.3}, {:.3}, {:.3}) of the sensor ({:.0} mm/s²); axis {} along ({:.3}, {:.3}, {:.3}) ({:.1} % of the motion)",
+                o.gravity_dir[0], o.gravity_dir[1], o.gravity_dir[2], o.gravity_mm_s2, a.axis,
+                o.axis_dir[0], o.axis_dir[1], o.axis_dir[2], o.axis_variance_pct
+            ),
+        ));
+    }
+    h.push_str(&row("command", esc(&a.command)));
+    h.push_str(&row("method", esc(&a.method)));
+    h.push_str(&row("not determined", esc(&a.undetermined.join("; "))));
+    h.push_str("</table>\n");
+    let fr = &a.frequency_response;
+    let db = |g: f64| 20.0 * g.max(1e-12).log10();
+    h.push_str(&chart(
+        "gain (measured H1 vs fitted model)",
+        "Hz",
+        "dB",
+        &[
+            Line {
+                label: "measured",
+                points: fr.iter().map(|p| (p.frequency_hz, db(p.gain))).collect(),
+                color: BLUE,
+            },
+            Line {
+                label: "model",
+                points: fr
+                    .iter()
+                    .map(|p| (p.frequency_hz, db(p.model_gain)))
+                    .collect(),
+                color: RED,
+            },
+        ],
+        &[(a.frequency_hz, "fitted f_n", GREEN)],
+    ));
+    h.push_str(&chart(
+        "phase",
+        "Hz",
+        "degrees",
+        &[
+            Line {
+                label: "measured",
+                points: fr.iter().map(|p| (p.frequency_hz, p.phase_deg)).collect(),
+                color: BLUE,
+            },
+            Line {
+                label: "model",
+                points: fr
+                    .iter()
+                    .map(|p| (p.frequency_hz, p.model_phase_deg))
+                    .collect(),
+                color: RED,
+            },
+        ],
+        &[(a.frequency_hz, "fitted f_n", GREEN)],
+    ));
+    h.push_str(&chart(
+        "coherence",
+        "Hz",
+        "γ²",
+        &[Line {
+            label: "coherence",
+            points: fr.iter().map(|p| (p.frequency_hz, p.coherence)).collect(),
+            color: BLUE,
+        }],
+        &[],
+    ));
+    let mut v = vec![(a.frequency_hz, "fitted f_n", GREEN)];
+    if let Some(k) = a.klipper_psd_peak_hz {
+        v.push((k, "Klipper's PSD peak", ORANGE));
+    }
+    h.push_str(&chart(
+        "power spectral density (Klipper's method)",
+        "Hz",
+        "PSD",
+        &[Line {
+            label: "PSD",
+            points: a.psd.iter().map(|p| (p[0], p[1])).collect(),
+            color: BLUE,
+        }],
+        &v,
+    ));
+    h.push_str(&chart(
+        "residual over time (measured − model)",
+        "s",
+        a.channel,
+        &[Line {
+            label: "residual",
+            points: a.residual.iter().map(|p| (p[0], p[1])).collect(),
+            color: BLUE,
+        }],
+        &[],
+    ));
+    h
+}
+
+/// The whole page.
+pub fn page(r: &FitReport) -> String {
+    let mut h = String::from(
+        "<!doctype html><html><head><meta charset=\"utf-8\"><title>hfbf-gcode calibration</title>\
+         <style>body{font-family:sans-serif;max-width:960px;margin:auto}table{border-collapse:collapse}\
+         th,td{border:1px solid #ccc;padding:4px 8px;text-align:left;vertical-align:top}th{background:#f4f4f4}</style>\
+         </head><body>\n",
+    );
+    h.push_str(&format!(
+        "<h1>Calibration fit</h1><p>Recording <code>{}</code> ({} format).</p>\n",
+        esc(&r.recording),
+        r.format
+    ));
+    for a in &r.axes {
+        h.push_str(&axis_section(a));
+    }
+    h.push_str("</body></html>\n");
+    h
+}

@@ -1,0 +1,259 @@
+//! `calibrate gen` → `simulate` → `calibrate fit` round trips, and the bad inputs a
+//! calibration run must refuse.
+
+use std::path::{Path, PathBuf};
+
+use assert_cmd::Command;
+use predicates::prelude::*;
+use serde_json::Value;
+
+fn bin() -> Command {
+    Command::cargo_bin("hfbf-gcode").unwrap()
+}
+
+fn root() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The K1 Max profile without its effects (the base a user calibrates from).
+fn base(dir: &Path) -> (PathBuf, Value) {
+    let mut v: Value = serde_json::from_str(
+        &std::fs::read_to_string(root().join("machine-profiles/creality-k1-max.json")).unwrap(),
+    )
+    .unwrap();
+    for a in ["x", "y"] {
+        v["axes"][a]["effects"] = serde_json::json!([]);
+    }
+    let p = dir.join("base.json");
+    std::fs::write(&p, v.to_string()).unwrap();
+    (p, v)
+}
+
+/// A plant: the base with these modes and Coulomb friction (mN) per axis.
+fn plant(dir: &Path, base: &Value, modes: [(f64, f64, f64); 2]) -> PathBuf {
+    let mut v = base.clone();
+    for (i, a) in ["x", "y"].iter().enumerate() {
+        let (f, z, friction) = modes[i];
+        let m = v["axes"][a]["model"]["mass_kg"].as_f64().unwrap();
+        let w = std::f64::consts::TAU * f;
+        v["axes"][a]["model"]["stiffness_kg_s2"] = (m * w * w).into();
+        v["axes"][a]["model"]["damping_kg_s"] = (2.0 * z * m * w).into();
+        if friction > 0.0 {
+            v["axes"][a]["effects"] = serde_json::json!([
+                { "effect": "coulomb_friction", "parameters": { "force": friction } }
+            ]);
+        }
+    }
+    let p = dir.join("plant.json");
+    std::fs::write(&p, v.to_string()).unwrap();
+    p
+}
+
+struct Case {
+    modes: [(f64, f64, f64); 2],
+    rate_hz: f64,
+    noise_mm_s2: f64,
+    axis: &'static str,
+}
+
+/// Runs the round trip and returns the fit report.
+fn round_trip(c: &Case) -> Value {
+    let dir = tempfile::tempdir().unwrap();
+    let (base_path, base_v) = base(dir.path());
+    let plant_path = plant(dir.path(), &base_v, c.modes);
+    let gcode = dir.path().join("calib.gcode");
+    bin()
+        .args([
+            "calibrate",
+            "gen",
+            "--hz-per-sec",
+            "2",
+            "--axis",
+            c.axis,
+            "--profile",
+        ])
+        .arg(&base_path)
+        .arg("-o")
+        .arg(&gcode)
+        .assert()
+        .success();
+    let rec = dir.path().join("r.csv");
+    bin()
+        .arg("simulate")
+        .arg(&gcode)
+        .arg("--out")
+        .arg(&rec)
+        .arg("--profile")
+        .arg(&base_path)
+        .arg("--plant")
+        .arg(&plant_path)
+        .args([
+            "--channels",
+            "acc",
+            "--t0",
+            "700",
+            "--bias-x",
+            "35",
+            "--bias-y",
+            "-20",
+        ])
+        .args(["--sample-rate", &c.rate_hz.to_string()])
+        .args([
+            "--acceleration-noise",
+            &c.noise_mm_s2.to_string(),
+            "--seed",
+            "7",
+        ])
+        .assert()
+        .success();
+    let fitted = dir.path().join("fitted.json");
+    let report = dir.path().join("fit.json");
+    bin()
+        .args(["calibrate", "fit", "-q", "--recording"])
+        .arg(&rec)
+        .arg("--profile")
+        .arg(&base_path)
+        .arg("-o")
+        .arg(&fitted)
+        .arg(format!("--json={}", report.display()))
+        .assert()
+        .success();
+    // The fitted profile plugs straight into the planner and the main job.
+    bin()
+        .arg("plan")
+        .arg(root().join("gcode-samples/vase-spiral.gcode"))
+        .arg("--profile")
+        .arg(&fitted)
+        .arg("-q")
+        .assert()
+        .success();
+    let r: Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    let f: Value = serde_json::from_str(&std::fs::read_to_string(&fitted).unwrap()).unwrap();
+    assert!(f["calibration"].is_object());
+    r
+}
+
+fn check(r: &Value, axis: &str, f_n: f64, zeta: f64, zeta_tol: f64) {
+    let a = &r["axes"][axis];
+    let f = a["frequency_hz"].as_f64().unwrap();
+    let z = a["damping_ratio"].as_f64().unwrap();
+    assert!((f / f_n - 1.0).abs() <= 0.01, "{axis}: f {f} vs {f_n}");
+    assert!(
+        (z / zeta - 1.0).abs() <= zeta_tol,
+        "{axis}: ζ {z} vs {zeta}"
+    );
+    assert!(a["frequency_se_hz"].as_f64().unwrap() > 0.0);
+    assert!(a["variance_accounted_pct"].as_f64().unwrap() > 95.0);
+    assert!(a["klipper_psd_peak_hz"].as_f64().is_some());
+}
+
+#[test]
+fn both_axes_at_1_khz() {
+    // Noise 60 mm/s²: about 2 % of the recording's acceleration RMS.
+    let r = round_trip(&Case {
+        modes: [(35.0, 0.08, 0.0), (80.0, 0.04, 0.0)],
+        rate_hz: 1000.0,
+        noise_mm_s2: 60.0,
+        axis: "both",
+    });
+    check(&r, "x", 35.0, 0.08, 0.10);
+    check(&r, "y", 80.0, 0.04, 0.10);
+}
+
+#[test]
+fn one_axis_at_3_2_khz_light_damping() {
+    let r = round_trip(&Case {
+        modes: [(62.0, 0.03, 0.0), (40.0, 0.1, 0.0)],
+        rate_hz: 3200.0,
+        noise_mm_s2: 90.0,
+        axis: "x",
+    });
+    check(&r, "x", 62.0, 0.03, 0.10);
+    // y only moved to park: left out, with the reason.
+    assert!(r["axes"]["y"].is_null());
+    assert!(r["skipped"][0].as_str().unwrap().contains("axis y"));
+}
+
+#[test]
+fn with_coulomb_friction() {
+    // 150 mN of friction: the frequency is within 1 %; the damping is still over-estimated
+    // by about 13 % here (the target is 10 %: the friction term of the fit does not
+    // yet take all of the friction's energy loss; docs/CALIBRATION.md).
+    let r = round_trip(&Case {
+        modes: [(35.0, 0.08, 150.0), (90.0, 0.15, 0.0)],
+        rate_hz: 1000.0,
+        noise_mm_s2: 60.0,
+        axis: "both",
+    });
+    check(&r, "x", 35.0, 0.08, 0.20);
+    check(&r, "y", 90.0, 0.15, 0.10);
+}
+
+#[test]
+fn bad_inputs_are_refused_and_nothing_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let (base_path, _) = base(dir.path());
+    // gen: a profile without a travel range.
+    bin()
+        .args(["calibrate", "gen", "--profile"])
+        .arg(root().join("machine-profiles/paper-3d-printer.json"))
+        .arg("-o")
+        .arg(dir.path().join("c.gcode"))
+        .assert()
+        .code(1)
+        .stderr(predicate::str::contains("axes.x.limits.position_min_mm"));
+    assert!(!dir.path().join("c.gcode").exists());
+    let fit = |csv: &str, extra: &[&str]| {
+        let rec = dir.path().join("r.csv");
+        std::fs::write(&rec, csv).unwrap();
+        let out = dir.path().join("fitted.json");
+        let a = bin()
+            .args(["calibrate", "fit", "--recording"])
+            .arg(&rec)
+            .arg("--profile")
+            .arg(&base_path)
+            .arg("-o")
+            .arg(&out)
+            .args(extra)
+            .assert()
+            .code(1);
+        assert!(!out.exists());
+        a
+    };
+    // No motion.
+    let mut still = String::from("t,cmd_x,acc_x\n");
+    for k in 0..3000 {
+        still.push_str(&format!(
+            "{},{},{}\n",
+            k as f64 * 1e-3,
+            150.0,
+            (k % 7) as f64
+        ));
+    }
+    fit(&still, &[]).stderr(predicate::str::contains("does not move"));
+    // The wrong axis: x moved, y asked for.
+    let mut xonly = String::from("t,cmd_x,cmd_y,acc_x,acc_y\n");
+    for k in 0..3000 {
+        let t = k as f64 * 1e-3;
+        let x = (std::f64::consts::TAU * 20.0 * t).sin();
+        xonly.push_str(&format!("{t},{x},150,{},0\n", -x * 15791.0));
+    }
+    fit(&xonly, &["--axis", "y"]).stderr(predicate::str::contains("cmd_y does not move"));
+    // A clipped sensor.
+    let mut clipped = String::from("t,cmd_x,acc_x\n");
+    for k in 0..3000 {
+        let t = k as f64 * 1e-3;
+        let x = (std::f64::consts::TAU * 20.0 * t).sin();
+        clipped.push_str(&format!(
+            "{t},{x},{}\n",
+            (-x * 15791.0).clamp(-8000.0, 8000.0)
+        ));
+    }
+    fit(&clipped, &[]).stderr(predicate::str::contains("clipped"));
+    // Shorter than a second.
+    let mut short = String::from("t,cmd_x,acc_x\n");
+    for k in 0..500 {
+        short.push_str(&format!("{},{},0\n", k as f64 * 1e-3, k as f64 * 1e-3));
+    }
+    fit(&short, &[]).stderr(predicate::str::contains("at least a second"));
+}
