@@ -176,17 +176,18 @@ fn one_axis_at_3_2_khz_light_damping() {
 
 #[test]
 fn with_coulomb_friction() {
-    // 150 mN of friction: the frequency is within 1 %; the damping is still over-estimated
-    // by about 13 % here (the target is 10 %: the friction term of the fit does not
-    // yet take all of the friction's energy loss; docs/CALIBRATION.md).
+    // 150 and 100 mN of friction: a fit that reads the friction's energy loss as damping
+    // would over-estimate ζ; friction is part of the model (stick and slip at reversals).
     let r = round_trip(&Case {
-        modes: [(35.0, 0.08, 150.0), (90.0, 0.15, 0.0)],
+        modes: [(35.0, 0.08, 150.0), (90.0, 0.15, 100.0)],
         rate_hz: 1000.0,
         noise_mm_s2: 60.0,
         axis: "both",
     });
-    check(&r, "x", 35.0, 0.08, 0.20);
+    check(&r, "x", 35.0, 0.08, 0.10);
     check(&r, "y", 90.0, 0.15, 0.10);
+    let fx = r["axes"]["x"]["friction_mn"].as_f64().unwrap();
+    assert!((fx / 150.0 - 1.0).abs() < 0.15, "friction {fx} mN");
 }
 
 #[test]

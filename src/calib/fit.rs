@@ -108,7 +108,9 @@ struct Responses {
     f: Vec<f64>,
 }
 
-fn responses(d: &AxisData, omega: f64, zeta: f64, r: &mut Responses) {
+/// `phi_sign_mm_s2`: the friction per mass whose effect on the velocity decides the
+/// friction force's sign (the previous estimate; 0 = the linear response's velocity).
+fn responses(d: &AxisData, omega: f64, zeta: f64, phi_sign_mm_s2: f64, r: &mut Responses) {
     let model = AxisModel {
         mass_kg: 1.0,
         damping_kg_s: 2.0 * zeta * omega,
@@ -127,11 +129,58 @@ fn responses(d: &AxisData, omega: f64, zeta: f64, r: &mut Responses) {
     // At rest in equilibrium with the first command (CONTRACTS §1).
     let mut z = nalgebra::Vector2::new(u[0], 0.0);
     let mut zf = nalgebra::Vector2::new(0.0, 0.0);
-    let mut w_prev = 0.0;
+    // Velocity change over one interval per unit friction force (per unit mass).
+    let b_unit = g0[1] / k;
+    let mut w_prev = f64::NAN;
     for i in 0..n {
-        let w = -sign(z[1]);
         let (y, v) = (z[0], z[1]);
         let (yf, vf) = (zf[0], zf[1]);
+        let z1 = if i + 1 < n {
+            phi * z + g0 * u[i] + g1 * ((u[i + 1] - u[i]) / ts)
+        } else {
+            z
+        };
+        // The friction force over the interval [i, i + 1] (a unit force −sgn(ẏ), ẏ the
+        // velocity of the model with friction φ). Coulomb friction is set-valued at rest:
+        // where the velocity would reverse inside the interval, or the axis is at rest, the
+        // force is what brings it to rest at the interval's end if friction can supply it
+        // (sticking), else full friction against the motion (slipping). Held at the sign
+        // of the start, the force would lag every reversal by half a sample on average and
+        // chatter at rest, which reads as extra damping.
+        let v_tot = v + phi_sign_mm_s2 * vf;
+        let w_int = if phi_sign_mm_s2 > 0.0 {
+            let v_free = z1[1] + phi_sign_mm_s2 * (phi * zf)[1];
+            let b = phi_sign_mm_s2 * b_unit;
+            let s0 = sign(v_tot);
+            let stick = (-v_free / b).clamp(-1.0, 1.0);
+            if s0 != 0.0 {
+                let slip = -s0;
+                if sign(v_free + b * slip) == s0 {
+                    slip
+                } else {
+                    stick
+                }
+            } else if (v_free / b).abs() <= 1.0 {
+                stick
+            } else {
+                -sign(v_free)
+            }
+        } else {
+            // First pass: the linear response's velocity, the reversal interpolated.
+            let (w0, w1) = (-sign(v), -sign(z1[1]));
+            if w1 != w0 && v != z1[1] {
+                let theta = (v / (v - z1[1])).clamp(0.0, 1.0);
+                theta * w0 + (1.0 - theta) * w1
+            } else {
+                w0
+            }
+        };
+        // The force at the sample instant: the mean of its left and right limits.
+        let w_here = if w_prev.is_nan() {
+            w_int
+        } else {
+            0.5 * (w_prev + w_int)
+        };
         match d.channel {
             Channel::Acc => {
                 let ud = if i == 0 {
@@ -142,7 +191,7 @@ fn responses(d: &AxisData, omega: f64, zeta: f64, r: &mut Responses) {
                     0.5 * (u[i + 1] - u[i - 1]) / ts
                 };
                 r.u.push(-c * v - k * (y - u[i]) + c * ud);
-                r.f.push(0.5 * (w + if i == 0 { w } else { w_prev }) - c * vf - k * yf);
+                r.f.push(w_here - c * vf - k * yf);
             }
             Channel::Pos => {
                 r.u.push(y);
@@ -150,9 +199,9 @@ fn responses(d: &AxisData, omega: f64, zeta: f64, r: &mut Responses) {
             }
         }
         if i + 1 < n {
-            z = phi * z + g0 * u[i] + g1 * ((u[i + 1] - u[i]) / ts);
-            // A constant force w over the interval is the model's constant command w/ω².
-            zf = phi * zf + g0 * (w / k);
+            z = z1;
+            // A constant force over the interval is the model's constant command w/ω².
+            zf = phi * zf + g0 * (w_int / k);
             // A state decaying at rest would become subnormal (100× slower arithmetic).
             for v in z.iter_mut().chain(zf.iter_mut()) {
                 if v.abs() < 1e-150 {
@@ -160,7 +209,7 @@ fn responses(d: &AxisData, omega: f64, zeta: f64, r: &mut Responses) {
                 }
             }
         }
-        w_prev = w;
+        w_prev = w_int;
     }
 }
 
@@ -269,6 +318,23 @@ pub fn initial_guess(d: &AxisData) -> Option<(f64, f64)> {
 
 /// Fits the axis starting from `f0_hz`, `zeta0`.
 pub fn fit_axis(d: &AxisData, f0_hz: f64, zeta0: f64) -> Result<AxisFit, FitError> {
+    // The friction force's sign follows the velocity the friction itself changes: fit with
+    // the linear response's sign first, then with the velocity of the model including the
+    // friction found, until the friction settles.
+    let mut fit = fit_axis_with(d, f0_hz, zeta0, 0.0)?;
+    for _ in 0..6 {
+        let phi = fit.friction_per_mass_mm_s2.max(0.0);
+        let next = fit_axis_with(d, fit.frequency_hz, fit.damping_ratio, phi)?;
+        let settled = (next.friction_per_mass_mm_s2 - phi).abs() <= 0.01 * phi.abs().max(1e-9);
+        fit = next;
+        if settled {
+            break;
+        }
+    }
+    Ok(fit)
+}
+
+fn fit_axis_with(d: &AxisData, f0_hz: f64, zeta0: f64, phi_sign: f64) -> Result<AxisFit, FitError> {
     let n = d.meas.len();
     if n < 100 || d.cmd_mm.len() != n {
         return Err(FitError::Data(format!("{n} samples are too few to fit")));
@@ -280,7 +346,7 @@ pub fn fit_axis(d: &AxisData, f0_hz: f64, zeta0: f64) -> Result<AxisFit, FitErro
     };
     let clamp_zeta = |z: f64| z.clamp(1e-4, 0.95);
     let eval = |p: [f64; 2], r: &mut Responses| {
-        responses(d, p[0].exp(), clamp_zeta(p[1]), r);
+        responses(d, p[0].exp(), clamp_zeta(p[1]), phi_sign, r);
         project(d, r, friction)
     };
     let mut p = [(std::f64::consts::TAU * f0_hz).ln(), clamp_zeta(zeta0)];
@@ -332,7 +398,7 @@ pub fn fit_axis(d: &AxisData, f0_hz: f64, zeta0: f64) -> Result<AxisFit, FitErro
                 lambda = (lambda * 0.3).max(1e-9);
                 improved = true;
                 if rel < 1e-9 || (dp[0].abs() < 1e-7 && dp[1].abs() < 1e-7) {
-                    return finish(d, p, theta, rss, iterations, &mut r, friction);
+                    return finish(d, p, theta, rss, iterations, &mut r, friction, phi_sign);
                 }
                 break;
             }
@@ -344,7 +410,7 @@ pub fn fit_axis(d: &AxisData, f0_hz: f64, zeta0: f64) -> Result<AxisFit, FitErro
         let _ = eval(p, &mut r);
     }
     let _ = eval(p, &mut r);
-    finish(d, p, theta, rss, iterations, &mut r, friction)
+    finish(d, p, theta, rss, iterations, &mut r, friction, phi_sign)
 }
 
 fn finish(
@@ -355,10 +421,11 @@ fn finish(
     iterations: u32,
     r: &mut Responses,
     friction: bool,
+    phi_sign: f64,
 ) -> Result<AxisFit, FitError> {
     let n = d.meas.len();
     // Full Jacobian over (ln ω, ζ, g, gφ, b), θ held for the first two columns.
-    responses(d, p[0].exp(), p[1], r);
+    responses(d, p[0].exp(), p[1], phi_sign, r);
     let model = |r: &Responses, i: usize| theta[0] * r.u[i] + theta[1] * r.f[i] + theta[2];
     let base: Vec<f64> = (0..n).map(|i| model(r, i)).collect();
     let cols_lin = (r.u.clone(), r.f.clone());
@@ -367,7 +434,7 @@ fn finish(
         let h = 1e-5;
         let mut q = p;
         q[j] += h;
-        responses(d, q[0].exp(), q[1], r);
+        responses(d, q[0].exp(), q[1], phi_sign, r);
         for i in 0..n {
             col[i] = (model(r, i) - base[i]) / h;
         }
@@ -430,6 +497,7 @@ pub fn residual(d: &AxisData, fit: &AxisFit) -> Vec<f64> {
         d,
         std::f64::consts::TAU * fit.frequency_hz,
         fit.damping_ratio,
+        fit.friction_per_mass_mm_s2.max(0.0),
         &mut r,
     );
     let gphi = fit.sensor_gain * fit.friction_per_mass_mm_s2;
