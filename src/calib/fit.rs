@@ -398,7 +398,7 @@ fn fit_axis_with(d: &AxisData, f0_hz: f64, zeta0: f64, phi_sign: f64) -> Result<
                 lambda = (lambda * 0.3).max(1e-9);
                 improved = true;
                 if rel < 1e-9 || (dp[0].abs() < 1e-7 && dp[1].abs() < 1e-7) {
-                    return finish(d, p, theta, rss, iterations, &mut r, friction, phi_sign);
+                    return finish(d, p, theta, rss, iterations, &mut r, phi_sign);
                 }
                 break;
             }
@@ -410,7 +410,7 @@ fn fit_axis_with(d: &AxisData, f0_hz: f64, zeta0: f64, phi_sign: f64) -> Result<
         let _ = eval(p, &mut r);
     }
     let _ = eval(p, &mut r);
-    finish(d, p, theta, rss, iterations, &mut r, friction, phi_sign)
+    finish(d, p, theta, rss, iterations, &mut r, phi_sign)
 }
 
 fn finish(
@@ -420,9 +420,9 @@ fn finish(
     rss: f64,
     iterations: u32,
     r: &mut Responses,
-    friction: bool,
     phi_sign: f64,
 ) -> Result<AxisFit, FitError> {
+    let friction = true;
     let n = d.meas.len();
     // Full Jacobian over (ln ω, ζ, g, gφ, b), θ held for the first two columns.
     responses(d, p[0].exp(), p[1], phi_sign, r);
