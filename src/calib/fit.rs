@@ -317,68 +317,67 @@ pub fn initial_guess(d: &AxisData) -> Option<(f64, f64)> {
 }
 
 /// Fits the axis starting from `f0_hz`, `zeta0`.
+///
+/// The friction force's sign follows the velocity the friction itself changes: the first
+/// steps take the linear response's velocity, then every accepted step re-simulates with
+/// the friction just found (a fixed point, reached when the friction settles and the step
+/// is negligible).
 pub fn fit_axis(d: &AxisData, f0_hz: f64, zeta0: f64) -> Result<AxisFit, FitError> {
-    // The friction force's sign follows the velocity the friction itself changes: fit with
-    // the linear response's sign first, then with the velocity of the model including the
-    // friction found, until the friction settles.
-    let mut fit = fit_axis_with(d, f0_hz, zeta0, 0.0)?;
-    for _ in 0..6 {
-        let phi = fit.friction_per_mass_mm_s2.max(0.0);
-        let next = fit_axis_with(d, fit.frequency_hz, fit.damping_ratio, phi)?;
-        let settled = (next.friction_per_mass_mm_s2 - phi).abs() <= 0.01 * phi.abs().max(1e-9);
-        fit = next;
-        if settled {
-            break;
-        }
-    }
-    Ok(fit)
-}
-
-fn fit_axis_with(d: &AxisData, f0_hz: f64, zeta0: f64, phi_sign: f64) -> Result<AxisFit, FitError> {
     let n = d.meas.len();
     if n < 100 || d.cmd_mm.len() != n {
         return Err(FitError::Data(format!("{n} samples are too few to fit")));
     }
     let friction = true;
-    let mut r = Responses {
+    let new_buf = || Responses {
         u: Vec::new(),
         f: Vec::new(),
     };
+    let (mut r, mut scratch) = (new_buf(), new_buf());
     let clamp_zeta = |z: f64| z.clamp(1e-4, 0.95);
-    let eval = |p: [f64; 2], r: &mut Responses| {
+    let eval = |p: [f64; 2], phi_sign: f64, r: &mut Responses| {
         responses(d, p[0].exp(), clamp_zeta(p[1]), phi_sign, r);
         project(d, r, friction)
     };
+    let friction_of = |th: &Vector3<f64>| {
+        if th[0] != 0.0 {
+            (th[1] / th[0]).max(0.0)
+        } else {
+            0.0
+        }
+    };
     let mut p = [(std::f64::consts::TAU * f0_hz).ln(), clamp_zeta(zeta0)];
-    let (mut theta, mut rss) = eval(p, &mut r);
+    let mut phi_sign = 0.0;
+    let (mut theta, mut rss) = eval(p, phi_sign, &mut r);
     let mut lambda = 1e-3;
     let mut iterations = 0;
     let steps = [1e-4, 1e-4];
     let mut base = vec![0.0; n];
-    let mut jac = [vec![0.0; n], vec![0.0; n]];
+    let mut jac0 = vec![0.0; n];
     for _ in 0..60 {
         iterations += 1;
         // Residual and its Jacobian by forward differences of the projected model.
         for i in 0..n {
             base[i] = theta[0] * r.u[i] + theta[1] * r.f[i] + theta[2];
         }
-        for (j, col) in jac.iter_mut().enumerate() {
-            let mut q = p;
-            q[j] += steps[j];
-            let (th, _) = eval(q, &mut r);
-            for i in 0..n {
-                col[i] = (th[0] * r.u[i] + th[1] * r.f[i] + th[2] - base[i]) / steps[j];
-            }
+        let mut q = p;
+        q[0] += steps[0];
+        let (th, _) = eval(q, phi_sign, &mut scratch);
+        for i in 0..n {
+            jac0[i] = (th[0] * scratch.u[i] + th[1] * scratch.f[i] + th[2] - base[i]) / steps[0];
         }
+        let mut q = p;
+        q[1] += steps[1];
+        let (th, _) = eval(q, phi_sign, &mut scratch);
         let mut jtj = nalgebra::Matrix2::zeros();
         let mut jtr = nalgebra::Vector2::zeros();
         for i in 0..n {
+            let j1 = (th[0] * scratch.u[i] + th[1] * scratch.f[i] + th[2] - base[i]) / steps[1];
             let e = d.meas[i] - base[i];
-            let g = nalgebra::Vector2::new(jac[0][i], jac[1][i]);
+            let g = nalgebra::Vector2::new(jac0[i], j1);
             jtj += g * g.transpose();
             jtr += g * e;
         }
-        let mut improved = false;
+        let mut step = None;
         for _ in 0..12 {
             let mut m = jtj;
             m[(0, 0)] *= 1.0 + lambda;
@@ -389,27 +388,34 @@ fn fit_axis_with(d: &AxisData, f0_hz: f64, zeta0: f64, phi_sign: f64) -> Result<
             };
             let dp = ch.solve(&jtr);
             let q = [p[0] + dp[0], clamp_zeta(p[1] + dp[1])];
-            let (th, rss_q) = eval(q, &mut r);
+            let (th, rss_q) = eval(q, phi_sign, &mut scratch);
             if rss_q < rss {
-                let rel = (rss - rss_q) / rss.max(f64::MIN_POSITIVE);
-                p = q;
-                theta = th;
-                rss = rss_q;
-                lambda = (lambda * 0.3).max(1e-9);
-                improved = true;
-                if rel < 1e-9 || (dp[0].abs() < 1e-7 && dp[1].abs() < 1e-7) {
-                    return finish(d, p, theta, rss, iterations, &mut r, phi_sign);
-                }
+                step = Some((q, th, rss_q, dp));
                 break;
             }
             lambda *= 10.0;
         }
-        if !improved {
+        let Some((q, th, rss_q, dp)) = step else {
             break;
+        };
+        let small = (rss - rss_q) < 1e-9 * rss || (dp[0].abs() < 1e-7 && dp[1].abs() < 1e-7);
+        p = q;
+        lambda = (lambda * 0.3).max(1e-9);
+        let phi_new = friction_of(&th);
+        let settled = (phi_new - phi_sign).abs() <= 0.01 * phi_new.max(1e-9) + 1e-6;
+        if settled {
+            std::mem::swap(&mut r, &mut scratch);
+            theta = th;
+            rss = rss_q;
+            if small {
+                break;
+            }
+        } else {
+            // Re-simulate with the friction found: the objective moves with it.
+            phi_sign = phi_new;
+            (theta, rss) = eval(p, phi_sign, &mut r);
         }
-        let _ = eval(p, &mut r);
     }
-    let _ = eval(p, &mut r);
     finish(d, p, theta, rss, iterations, &mut r, phi_sign)
 }
 
