@@ -464,6 +464,25 @@ pub fn pieces_duration_s(pieces: &[(f64, f64)]) -> f64 {
     pieces.last().map_or(0.0, |p| p.0)
 }
 
+/// `cmd` delayed by `lag_samples` (fractional) onto `n` samples, held at its ends.
+pub fn shift(cmd: &[f64], lag_samples: f64, n: usize) -> Vec<f64> {
+    let last = cmd[cmd.len() - 1];
+    (0..n)
+        .map(|k| {
+            let x = k as f64 - lag_samples;
+            if x <= 0.0 {
+                cmd[0]
+            } else if x >= (cmd.len() - 1) as f64 {
+                last
+            } else {
+                let i = x.floor() as usize;
+                let f = x - i as f64;
+                cmd[i] + (cmd[i + 1] - cmd[i]) * f
+            }
+        })
+        .collect()
+}
+
 /// Aligns a command (positions at the measurement's rate, starting at the command's own
 /// t = 0) with a measured acceleration: the lag of the largest |cross-correlation| of the
 /// commanded and measured accelerations, refined to a fraction of a sample. Returns the

@@ -207,29 +207,55 @@ pub fn fit_recording(
                     )
                 }
             };
-            let (mut cmd, lag, sign) = data::align(&cmd_own, &meas, ts).ok_or_else(|| {
+            let (cmd, lag, sign) = data::align(&cmd_own, &meas, ts).ok_or_else(|| {
                 RunError::Unidentifiable(
                     "the command and the recording do not correlate: no motion in the recording?"
                         .into(),
                 )
             })?;
-            if let Some(pieces) = &pieces {
-                // Exact samples of the rebuilt motion at the measurement's instants.
-                cmd = data::sample_pieces(pieces, -lag, ts, meas.len());
-            }
             let meas: Vec<f64> = meas.iter().map(|m| sign * m).collect();
             let mut orient = orient;
             if sign < 0.0 {
                 orient.axis_dir = orient.axis_dir.map(|v| -v);
             }
-            clock.offset_s = clock.t_start_s + lag;
-            let d = AxisData {
+            // The command at the measurement's instants for a clock offset.
+            let n_meas = meas.len();
+            let command_at = |lag: f64| -> Vec<f64> {
+                match &pieces {
+                    // Exact samples of the rebuilt motion.
+                    Some(pieces) => data::sample_pieces(pieces, -lag, ts, n_meas),
+                    None => data::shift(&cmd_own, lag / ts, n_meas),
+                }
+            };
+            // The cross-correlation peak lags by the axis' own delay: refine the offset on
+            // the measured frequency response's phase against the model's (first with the
+            // guess from its magnitude, then with the fitted model).
+            let mut lag = lag;
+            let mut d = AxisData {
                 ts_s: ts,
                 t0_s: clock.t_start_s,
-                cmd_mm: cmd,
+                cmd_mm: if pieces.is_some() {
+                    command_at(lag)
+                } else {
+                    cmd
+                },
                 meas,
                 channel: Channel::Acc,
             };
+            let mut model = fit::initial_guess(&d);
+            for _ in 0..3 {
+                let Some((f0, z0)) = model else { break };
+                let delta = phase_delay_s(&d, f0, z0);
+                lag += delta;
+                d.cmd_mm = command_at(lag);
+                model = fit::initial_guess(&d)
+                    .and_then(|(f, z)| fit::fit_axis(&d, f, z).ok())
+                    .map(|fit| (fit.frequency_hz, fit.damping_ratio));
+                if delta.abs() < 0.02 * ts {
+                    break;
+                }
+            }
+            clock.offset_s = clock.t_start_s + lag;
             axes.push(identify(a, d, profile, clock, Some(orient), describe)?);
         }
     }
@@ -242,6 +268,43 @@ pub fn fit_recording(
         axes,
         skipped,
     })
+}
+
+/// The command's extra delay against the measurement (s): the shift that best aligns the
+/// measured frequency response's phase with the model's (coherence-weighted, robust to
+/// phase wrapping: minimises Σ w·(1 − cos(φ_measured − φ_model + ωΔ))).
+fn phase_delay_s(d: &AxisData, f_n: f64, zeta: f64) -> f64 {
+    let s = fit::frequency_response(d);
+    let Some((lo, hi)) = fit::excited_band(&s) else {
+        return 0.0;
+    };
+    let bins: Vec<(f64, f64, f64)> = (0..s.freq_hz.len())
+        .filter(|&i| s.freq_hz[i] >= lo && s.freq_hz[i] <= hi && s.coherence(i) > 0.5)
+        .map(|i| {
+            let r = s.h1(i).arg() - model_h(s.freq_hz[i], f_n, zeta, 1.0).arg();
+            (std::f64::consts::TAU * s.freq_hz[i], r, s.coherence(i))
+        })
+        .collect();
+    let cost = |delta: f64| -> f64 {
+        bins.iter()
+            .map(|&(w, r, c)| c * (1.0 - (r + w * delta).cos()))
+            .sum()
+    };
+    // Coarse scan over ±20 ms, then finer around the best.
+    let mut best = (0.0, cost(0.0));
+    let mut span = 0.02;
+    for _ in 0..4 {
+        let centre = best.0;
+        for k in -200..=200 {
+            let delta = centre + span * k as f64 / 200.0;
+            let c = cost(delta);
+            if c < best.1 {
+                best = (delta, c);
+            }
+        }
+        span /= 50.0;
+    }
+    best.0
 }
 
 fn model_h(f_hz: f64, fn_hz: f64, zeta: f64, gain: f64) -> Complex64 {
