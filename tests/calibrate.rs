@@ -323,7 +323,7 @@ fn klipper_file(
     };
     let count = 0.0039 * 9806.65;
     let mut text = String::from("#time,accel_x,accel_y,accel_z\n");
-    let t_host = 8123.456_789;
+    let t_host = 8_123.456_789;
     for (k, a) in acc.iter().enumerate() {
         let mut printer = [0.0, 0.0, 9806.65];
         printer[axis] += a;
