@@ -117,28 +117,39 @@ fn responses(d: &AxisData, omega: f64, zeta: f64, phi_sign_mm_s2: f64, r: &mut R
         stiffness_kg_s2: omega * omega,
     };
     let disc = DiscreteAxis::from_model(&model, d.ts_s);
-    let (phi, g0, g1) = (disc.phi(), disc.gamma0(), disc.gamma1());
+    let (ph, g0, g1) = (disc.phi(), disc.gamma0(), disc.gamma1());
+    // Scalar copies: the recursion is a few multiply-adds per sample.
+    let (p00, p01, p10, p11) = (ph[(0, 0)], ph[(0, 1)], ph[(1, 0)], ph[(1, 1)]);
+    let (a0, a1, b0, b1) = (g0[0], g0[1], g1[0], g1[1]);
     let (c, k) = (model.damping_kg_s, model.stiffness_kg_s2);
+    let inv_k = 1.0 / k;
     let u = &d.cmd_mm;
     let n = u.len();
     let ts = d.ts_s;
+    let inv_ts = 1.0 / ts;
+    let acc = d.channel == Channel::Acc;
+    let phi_s = phi_sign_mm_s2;
     r.u.clear();
     r.f.clear();
-    r.u.reserve(n);
-    r.f.reserve(n);
-    // At rest in equilibrium with the first command (CONTRACTS §1).
-    let mut z = nalgebra::Vector2::new(u[0], 0.0);
-    let mut zf = nalgebra::Vector2::new(0.0, 0.0);
+    r.u.resize(n, 0.0);
+    r.f.resize(n, 0.0);
     // Velocity change over one interval per unit friction force (per unit mass).
-    let b_unit = g0[1] / k;
+    let b_unit = a1 * inv_k;
+    let b = phi_s * b_unit;
+    // At rest in equilibrium with the first command (CONTRACTS §1).
+    let (mut y, mut v) = (u[0], 0.0f64);
+    let (mut yf, mut vf) = (0.0f64, 0.0f64);
     let mut w_prev = f64::NAN;
     for i in 0..n {
-        let (y, v) = (z[0], z[1]);
-        let (yf, vf) = (zf[0], zf[1]);
-        let z1 = if i + 1 < n {
-            phi * z + g0 * u[i] + g1 * ((u[i + 1] - u[i]) / ts)
+        let last = i + 1 == n;
+        let (y1, v1) = if last {
+            (y, v)
         } else {
-            z
+            let slope = (u[i + 1] - u[i]) * inv_ts;
+            (
+                p00 * y + p01 * v + a0 * u[i] + b0 * slope,
+                p10 * y + p11 * v + a1 * u[i] + b1 * slope,
+            )
         };
         // The friction force over the interval [i, i + 1] (a unit force −sgn(ẏ), ẏ the
         // velocity of the model with friction φ). Coulomb friction is set-valued at rest:
@@ -147,16 +158,14 @@ fn responses(d: &AxisData, omega: f64, zeta: f64, phi_sign_mm_s2: f64, r: &mut R
         // (sticking), else full friction against the motion (slipping). Held at the sign
         // of the start, the force would lag every reversal by half a sample on average and
         // chatter at rest, which reads as extra damping.
-        let v_tot = v + phi_sign_mm_s2 * vf;
-        let w_int = if phi_sign_mm_s2 > 0.0 {
-            let v_free = z1[1] + phi_sign_mm_s2 * (phi * zf)[1];
-            let b = phi_sign_mm_s2 * b_unit;
+        let w_int = if phi_s > 0.0 {
+            let v_tot = v + phi_s * vf;
+            let v_free = v1 + phi_s * (p10 * yf + p11 * vf);
             let s0 = sign(v_tot);
             let stick = (-v_free / b).clamp(-1.0, 1.0);
             if s0 != 0.0 {
-                let slip = -s0;
-                if sign(v_free + b * slip) == s0 {
-                    slip
+                if sign(v_free - b * s0) == s0 {
+                    -s0
                 } else {
                     stick
                 }
@@ -166,10 +175,10 @@ fn responses(d: &AxisData, omega: f64, zeta: f64, phi_sign_mm_s2: f64, r: &mut R
                 -sign(v_free)
             }
         } else {
-            // First pass: the linear response's velocity, the reversal interpolated.
-            let (w0, w1) = (-sign(v), -sign(z1[1]));
-            if w1 != w0 && v != z1[1] {
-                let theta = (v / (v - z1[1])).clamp(0.0, 1.0);
+            // First steps: the linear response's velocity, the reversal interpolated.
+            let (w0, w1) = (-sign(v), -sign(v1));
+            if w1 != w0 && v != v1 {
+                let theta = (v / (v - v1)).clamp(0.0, 1.0);
                 theta * w0 + (1.0 - theta) * w1
             } else {
                 w0
@@ -181,33 +190,27 @@ fn responses(d: &AxisData, omega: f64, zeta: f64, phi_sign_mm_s2: f64, r: &mut R
         } else {
             0.5 * (w_prev + w_int)
         };
-        match d.channel {
-            Channel::Acc => {
-                let ud = if i == 0 {
-                    0.0
-                } else if i + 1 == n {
-                    0.5 * (u[i] - u[i - 1]) / ts
-                } else {
-                    0.5 * (u[i + 1] - u[i - 1]) / ts
-                };
-                r.u.push(-c * v - k * (y - u[i]) + c * ud);
-                r.f.push(w_here - c * vf - k * yf);
-            }
-            Channel::Pos => {
-                r.u.push(y);
-                r.f.push(yf);
-            }
+        if acc {
+            let ud = if i == 0 {
+                0.0
+            } else if last {
+                0.5 * (u[i] - u[i - 1]) * inv_ts
+            } else {
+                0.5 * (u[i + 1] - u[i - 1]) * inv_ts
+            };
+            r.u[i] = -c * v - k * (y - u[i]) + c * ud;
+            r.f[i] = w_here - c * vf - k * yf;
+        } else {
+            r.u[i] = y;
+            r.f[i] = yf;
         }
-        if i + 1 < n {
-            z = z1;
+        if !last {
             // A constant force over the interval is the model's constant command w/ω².
-            zf = phi * zf + g0 * (w_int / k);
-            // A state decaying at rest would become subnormal (100× slower arithmetic).
-            for v in z.iter_mut().chain(zf.iter_mut()) {
-                if v.abs() < 1e-150 {
-                    *v = 0.0;
-                }
-            }
+            let cf = w_int * inv_k;
+            let (yf1, vf1) = (p00 * yf + p01 * vf + a0 * cf, p10 * yf + p11 * vf + a1 * cf);
+            // States decaying at rest would become subnormal (100× slower arithmetic).
+            let flush = |x: f64| if x.abs() < 1e-150 { 0.0 } else { x };
+            (y, v, yf, vf) = (y1, flush(v1), flush(yf1), flush(vf1));
         }
         w_prev = w_int;
     }

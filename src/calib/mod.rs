@@ -11,3 +11,4 @@ pub mod fit;
 pub mod gen;
 pub mod run;
 pub mod spectrum;
+pub mod synth;

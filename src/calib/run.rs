@@ -156,7 +156,7 @@ pub fn fit_recording(
             let mut errors = Vec::new();
             for (a, d) in list {
                 let cmd = "the recording's cmd column".to_string();
-                match identify(a, d, profile, clock, None, cmd) {
+                match identify(a, d, profile, clock, None, cmd, None) {
                     Ok(r) => axes.push(r),
                     // Without --axis, an axis that only moved to park is left out.
                     Err(e) if o.axis.is_none() => errors.push(e.to_string()),
@@ -242,21 +242,34 @@ pub fn fit_recording(
                 meas,
                 channel: Channel::Acc,
             };
-            let mut model = fit::initial_guess(&d);
-            for _ in 0..3 {
-                let Some((f0, z0)) = model else { break };
-                let delta = phase_delay_s(&d, f0, z0);
-                lag += delta;
+            // With the model guessed from the response's magnitude; `identify` re-checks the
+            // offset against the fitted model and refits if it moved.
+            let mut start = None;
+            if let Some((f0, z0)) = fit::initial_guess(&d) {
+                lag += phase_delay_s(&d, f0, z0);
                 d.cmd_mm = command_at(lag);
-                model = fit::initial_guess(&d)
-                    .and_then(|(f, z)| fit::fit_axis(&d, f, z).ok())
-                    .map(|fit| (fit.frequency_hz, fit.damping_ratio));
-                if delta.abs() < 0.02 * ts {
-                    break;
+                // Against the fitted model, once more: `identify` then refits from there.
+                if let Some(fit) =
+                    fit::initial_guess(&d).and_then(|(f, z)| fit::fit_axis(&d, f, z).ok())
+                {
+                    let delta = phase_delay_s(&d, fit.frequency_hz, fit.damping_ratio);
+                    if delta.abs() > 0.01 * ts {
+                        lag += delta;
+                        d.cmd_mm = command_at(lag);
+                    }
+                    start = Some((fit.frequency_hz, fit.damping_ratio));
                 }
             }
             clock.offset_s = clock.t_start_s + lag;
-            axes.push(identify(a, d, profile, clock, Some(orient), describe)?);
+            axes.push(identify(
+                a,
+                d,
+                profile,
+                clock,
+                Some(orient),
+                describe,
+                start,
+            )?);
         }
     }
     Ok(FitReport {
@@ -322,6 +335,7 @@ fn identify(
     clock: ClockInfo,
     orientation: Option<Orientation>,
     command: String,
+    start: Option<(f64, f64)>,
 ) -> Result<AxisReport, RunError> {
     let name = ["x", "y"][a];
     let s = fit::frequency_response(&d);
@@ -330,7 +344,7 @@ fn identify(
             "axis {name}: the command does not move: no motion to identify the axis from"
         )));
     };
-    let Some((f0, z0)) = fit::initial_guess(&d) else {
+    let Some((f0, z0)) = start.or_else(|| fit::initial_guess(&d)) else {
         return Err(RunError::Unidentifiable(format!(
             "axis {name}: the measured response does not follow the command (coherence below 0.5 everywhere the command excites, {lo:.0}–{hi:.0} Hz): a recording of another axis, or of no motion?"
         )));
