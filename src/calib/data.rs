@@ -483,6 +483,47 @@ pub fn shift(cmd: &[f64], lag_samples: f64, n: usize) -> Vec<f64> {
         .collect()
 }
 
+/// The shift (samples, fractional) within ±`max_lag` by which `model` must be delayed to
+/// match `meas` best (largest correlation, parabolic refinement).
+pub fn best_lag(model: &[f64], meas: &[f64], max_lag: i64) -> Option<f64> {
+    let n = model.len().min(meas.len()) as i64;
+    let mm = meas.iter().sum::<f64>() / meas.len() as f64;
+    let corr = |l: i64| -> f64 {
+        let (a, b) = if l >= 0 { (0, l) } else { (-l, 0) };
+        let len = n - a.max(b);
+        (0..len.max(0))
+            .map(|i| model[(i + a) as usize] * (meas[(i + b) as usize] - mm))
+            .sum()
+    };
+    // Coarse: every 4th lag, then every lag around the best.
+    let mut best = (0i64, f64::NEG_INFINITY);
+    let mut l = -max_lag;
+    while l <= max_lag {
+        let c = corr(l);
+        if c > best.1 {
+            best = (l, c);
+        }
+        l += 4;
+    }
+    for l in best.0 - 4..=best.0 + 4 {
+        let c = corr(l);
+        if c > best.1 {
+            best = (l, c);
+        }
+    }
+    if !best.1.is_finite() || best.1 <= 0.0 {
+        return None;
+    }
+    let (cm, c0, cp) = (corr(best.0 - 1), best.1, corr(best.0 + 1));
+    let den = cm - 2.0 * c0 + cp;
+    let frac = if den < 0.0 {
+        (0.5 * (cm - cp) / den).clamp(-0.5, 0.5)
+    } else {
+        0.0
+    };
+    Some(best.0 as f64 + frac)
+}
+
 /// Aligns a command (positions at the measurement's rate, starting at the command's own
 /// t = 0) with a measured acceleration: the lag of the largest |cross-correlation| of the
 /// commanded and measured accelerations, refined to a fraction of a sample. Returns the

@@ -23,7 +23,7 @@
 
 use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
-use super::spectrum::{self, hann, welch, CrossSpectra};
+use super::spectrum::{hann, welch, CrossSpectra};
 use crate::model::DiscreteAxis;
 use crate::profile::AxisModel;
 
@@ -293,30 +293,58 @@ pub fn excited_band(s: &CrossSpectra) -> Option<(f64, f64)> {
     Some((s.freq_hz[*on.first()?], s.freq_hz[*on.last()?]))
 }
 
-/// A starting point (Hz, ζ) from the measured frequency response: the largest |H1| where
-/// the command excites the axis and the coherence exceeds 0.5, ζ from the half-power width
-/// of |H1|².
+/// A starting point (Hz, ζ) from the measured frequency response: the mode whose
+/// response, with the best real gain, is closest to the measured H1 (coherence-weighted,
+/// where the command excites the axis and the coherence exceeds 0.3), over a grid of
+/// 1 % steps in frequency (2–250 Hz) and damping ratios 0.01–0.3. Global, so the
+/// time-domain fit starts in the right valley.
 pub fn initial_guess(d: &AxisData) -> Option<(f64, f64)> {
     let s = frequency_response(d);
     let (lo, hi) = excited_band(&s)?;
-    let mag2: Vec<f64> = (0..s.freq_hz.len())
-        .map(|i| {
+    let bins: Vec<(f64, rustfft::num_complex::Complex64, f64)> = (0..s.freq_hz.len())
+        .filter(|&i| {
             let f = s.freq_hz[i];
-            if f >= lo.max(2.0) && f <= hi && s.coherence(i) > 0.5 {
-                s.h1(i).norm_sqr()
-            } else {
-                0.0
-            }
+            f >= lo.max(2.0) && f <= hi.min(300.0) && s.coherence(i) > 0.3
         })
+        .map(|i| (s.freq_hz[i], s.h1(i), s.coherence(i)))
         .collect();
-    let (f, _, i) = spectrum::peak(&s.freq_hz, &mag2, lo.max(2.0), hi)?;
-    if mag2[i] <= 0.0 {
+    if bins.len() < 5 {
         return None;
     }
-    let zeta = spectrum::half_power_damping(&s.freq_hz, &mag2, i)
-        .unwrap_or(0.05)
-        .clamp(0.01, 0.3);
-    Some((f, zeta))
+    let total: f64 = bins.iter().map(|(_, h, c)| c * h.norm_sqr()).sum();
+    let mut best: Option<(f64, f64, f64)> = None;
+    let mut f_n = 2.0f64;
+    while f_n <= 250.0 {
+        let w = std::f64::consts::TAU * f_n;
+        for &zeta in &[0.01, 0.02, 0.035, 0.05, 0.07, 0.1, 0.14, 0.2, 0.3] {
+            let (mut hm_h, mut hm_hm) = (0.0, 0.0);
+            let model: Vec<rustfft::num_complex::Complex64> = bins
+                .iter()
+                .map(|&(f, _, _)| {
+                    let sj = rustfft::num_complex::Complex64::new(0.0, std::f64::consts::TAU * f);
+                    let num =
+                        rustfft::num_complex::Complex64::new(w * w, 0.0) + sj * (2.0 * zeta * w);
+                    num / (sj * sj + sj * (2.0 * zeta * w) + w * w)
+                })
+                .collect();
+            for (m, (_, h, c)) in model.iter().zip(&bins) {
+                hm_h += c * (h * m.conj()).re;
+                hm_hm += c * m.norm_sqr();
+            }
+            let g = if hm_hm > 0.0 { hm_h / hm_hm } else { 0.0 };
+            let cost: f64 = model
+                .iter()
+                .zip(&bins)
+                .map(|(m, (_, h, c))| c * (h - m * g).norm_sqr())
+                .sum::<f64>()
+                / total.max(f64::MIN_POSITIVE);
+            if best.is_none_or(|b| cost < b.2) {
+                best = Some((f_n, zeta, cost));
+            }
+        }
+        f_n *= 1.01;
+    }
+    best.map(|(f, z, _)| (f, z))
 }
 
 /// Fits the axis starting from `f0_hz`, `zeta0`.
@@ -513,6 +541,16 @@ pub fn residual(d: &AxisData, fit: &AxisFit) -> Vec<f64> {
     (0..d.meas.len())
         .map(|i| d.meas[i] - fit.sensor_gain * r.u[i] - gphi * r.f[i] - fit.sensor_bias)
         .collect()
+}
+
+/// The linear model's response (channel units, unit gain, no friction) at f_n, ζ.
+pub fn model_response(d: &AxisData, f_hz: f64, zeta: f64) -> Vec<f64> {
+    let mut r = Responses {
+        u: Vec::new(),
+        f: Vec::new(),
+    };
+    responses(d, std::f64::consts::TAU * f_hz, zeta, 0.0, &mut r);
+    r.u
 }
 
 #[cfg(test)]

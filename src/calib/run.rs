@@ -244,6 +244,21 @@ pub fn fit_recording(
             };
             // With the model guessed from the response's magnitude; `identify` re-checks the
             // offset against the fitted model and refits if it moved.
+            // The correlation of the command's acceleration with the measured one peaks late
+            // by the axis' own delay (up to a quarter period near resonance): correlate the
+            // measurement with the model's response instead, the mode taken from Klipper's
+            // PSD peak and its half-power width.
+            let (kf, kp) = spectrum::klipper_psd(&d.meas, 1.0 / ts);
+            if let Some((fk, _, ik)) = spectrum::peak(&kf, &kp, 5.0, 200.0) {
+                let zk = spectrum::half_power_damping(&kf, &kp, ik)
+                    .unwrap_or(0.05)
+                    .clamp(0.01, 0.3);
+                let predicted = fit::model_response(&d, fk, zk);
+                if let Some(delta) = data::best_lag(&predicted, &d.meas, (0.05 / ts) as i64) {
+                    lag += delta * ts;
+                    d.cmd_mm = command_at(lag);
+                }
+            }
             let mut start = None;
             if let Some((f0, z0)) = fit::initial_guess(&d) {
                 lag += phase_delay_s(&d, f0, z0);
