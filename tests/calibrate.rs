@@ -339,3 +339,48 @@ fn klipper_raw_files_of_test_resonances() {
     let rate = a["clock"]["sample_rate_hz"].as_f64().unwrap();
     assert!((rate - 3200.0).abs() < 1.0, "{rate}");
 }
+
+#[test]
+fn klipper_files_across_the_band_beat_klippers_psd_peak() {
+    use hfbf_gcode::calib::data::KlipperTest;
+    use hfbf_gcode::calib::synth::klipper_raw_text;
+    let dir = tempfile::tempdir().unwrap();
+    let test = KlipperTest {
+        hz_per_s: 2.0,
+        ..KlipperTest::default()
+    };
+    // (axis, f_n, ζ, friction mN): low, high and heavily damped modes.
+    for (i, &(axis, f_n, zeta, friction)) in [
+        (0, 25.0, 0.05, 0.0),
+        (1, 85.0, 0.12, 0.0),
+        (0, 130.0, 0.05, 40.0),
+        (1, 20.0, 0.1, 100.0),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let name = ["x", "y"][axis];
+        let p = dir.path().join(format!("raw_data_{name}_{i}.csv"));
+        std::fs::write(
+            &p,
+            klipper_raw_text(axis, (f_n, zeta, friction), &test, 3200.0, 11 + i as u64),
+        )
+        .unwrap();
+        let r = fit_klipper(&p, &["--klipper-hz-per-sec", "2"]);
+        let a = &r["axes"][name];
+        let (f, z) = (
+            a["frequency_hz"].as_f64().unwrap(),
+            a["damping_ratio"].as_f64().unwrap(),
+        );
+        assert!((f / f_n - 1.0).abs() <= 0.01, "{name} {f_n} Hz: {f}");
+        assert!(
+            (z / zeta - 1.0).abs() <= 0.10,
+            "{name} {f_n} Hz: ζ {z} vs {zeta}"
+        );
+        let k = a["klipper_psd_peak_hz"].as_f64().unwrap();
+        assert!(
+            (f - f_n).abs() <= (k - f_n).abs() + 0.01,
+            "{f_n} Hz: ours {f}, Klipper's {k}"
+        );
+    }
+}

@@ -484,8 +484,9 @@ pub fn shift(cmd: &[f64], lag_samples: f64, n: usize) -> Vec<f64> {
 }
 
 /// The shift (samples, fractional) within ±`max_lag` by which `model` must be delayed to
-/// match `meas` best (largest correlation, parabolic refinement).
-pub fn best_lag(model: &[f64], meas: &[f64], max_lag: i64) -> Option<f64> {
+/// match `meas` best, and the sign of the match: the largest |correlation| (an earlier
+/// alignment can land half a period off with the sign flipped), refined by a parabola.
+pub fn best_lag(model: &[f64], meas: &[f64], max_lag: i64) -> Option<(f64, f64)> {
     let n = model.len().min(meas.len()) as i64;
     let mm = meas.iter().sum::<f64>() / meas.len() as f64;
     let corr = |l: i64| -> f64 {
@@ -495,33 +496,38 @@ pub fn best_lag(model: &[f64], meas: &[f64], max_lag: i64) -> Option<f64> {
             .map(|i| model[(i + a) as usize] * (meas[(i + b) as usize] - mm))
             .sum()
     };
-    // Coarse: every 4th lag, then every lag around the best.
-    let mut best = (0i64, f64::NEG_INFINITY);
+    // Coarse: every 2nd lag, then every lag around the best.
+    let mut best = (0i64, 0.0f64);
     let mut l = -max_lag;
     while l <= max_lag {
         let c = corr(l);
-        if c > best.1 {
+        if c.abs() > best.1.abs() {
             best = (l, c);
         }
-        l += 4;
+        l += 2;
     }
-    for l in best.0 - 4..=best.0 + 4 {
+    for l in best.0 - 2..=best.0 + 2 {
         let c = corr(l);
-        if c > best.1 {
+        if c.abs() > best.1.abs() {
             best = (l, c);
         }
     }
-    if !best.1.is_finite() || best.1 <= 0.0 {
+    if !best.1.is_finite() || best.1 == 0.0 {
         return None;
     }
-    let (cm, c0, cp) = (corr(best.0 - 1), best.1, corr(best.0 + 1));
+    let sign = best.1.signum();
+    let (cm, c0, cp) = (
+        sign * corr(best.0 - 1),
+        sign * best.1,
+        sign * corr(best.0 + 1),
+    );
     let den = cm - 2.0 * c0 + cp;
     let frac = if den < 0.0 {
         (0.5 * (cm - cp) / den).clamp(-0.5, 0.5)
     } else {
         0.0
     };
-    Some(best.0 as f64 + frac)
+    Some((best.0 as f64 + frac, sign))
 }
 
 /// Aligns a command (positions at the measurement's rate, starting at the command's own

@@ -254,9 +254,14 @@ pub fn fit_recording(
                     .unwrap_or(0.05)
                     .clamp(0.01, 0.3);
                 let predicted = fit::model_response(&d, fk, zk);
-                if let Some(delta) = data::best_lag(&predicted, &d.meas, (0.05 / ts) as i64) {
+                if let Some((delta, sign)) = data::best_lag(&predicted, &d.meas, (0.05 / ts) as i64)
+                {
                     lag += delta * ts;
                     d.cmd_mm = command_at(lag);
+                    if sign < 0.0 {
+                        d.meas.iter_mut().for_each(|m| *m = -*m);
+                        orient.axis_dir = orient.axis_dir.map(|v| -v);
+                    }
                 }
             }
             let mut start = None;
