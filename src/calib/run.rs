@@ -406,8 +406,10 @@ fn identify(
             fit.friction_per_mass_se_mm_s2 * m
         ));
     }
+    // Up to where the response says something: 2.5 f_n, at least 200 Hz, within the band.
+    let f_top = hi.min((2.5 * f).max(200.0));
     let frequency_response = (0..s.freq_hz.len())
-        .filter(|&i| s.freq_hz[i] >= lo && s.freq_hz[i] <= hi)
+        .filter(|&i| s.freq_hz[i] >= lo && s.freq_hz[i] <= f_top)
         .map(|i| {
             let h = s.h1(i);
             let hm = model_h(s.freq_hz[i], f, fit.damping_ratio, fit.sensor_gain);
@@ -460,7 +462,7 @@ fn identify(
         residual_rms: fit.residual_rms,
         variance_accounted_pct: fit.variance_accounted_pct,
         method: format!(
-            "time-domain output-error fit of the FOH-discretised axis to the measured {} (variable projection: Levenberg–Marquardt on f and ζ; sensor gain, sensor bias and Coulomb friction by least squares), started from the H1 frequency-response peak; command: {command}",
+            "time-domain output-error fit of the FOH-discretised axis to the measured {} (variable projection: Levenberg–Marquardt on f and ζ; sensor gain, sensor bias and Coulomb friction by least squares), started from a grid fit of the measured H1 frequency response; command: {command}",
             if d.channel == Channel::Acc { "acceleration" } else { "position" }
         ),
         friction_mn: fit.friction_per_mass_mm_s2 * m,

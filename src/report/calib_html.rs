@@ -103,7 +103,7 @@ fn axis_section(a: &AxisReport) -> String {
     h.push_str(&row(
         "natural frequency",
         format!(
-            "{:.3} Hz ± {:.3} (95 %: {:.3}–{:.3})",
+            "{:.3} Hz ± {:.2e} (95 %: {:.4}–{:.4})",
             a.frequency_hz,
             a.frequency_se_hz,
             a.frequency_interval_hz[0],
@@ -113,7 +113,7 @@ fn axis_section(a: &AxisReport) -> String {
     h.push_str(&row(
         "damping ratio",
         format!(
-            "{:.4} ± {:.4} (95 %: {:.4}–{:.4})",
+            "{:.4} ± {:.2e} (95 %: {:.5}–{:.5})",
             a.damping_ratio,
             a.damping_ratio_se,
             a.damping_ratio_interval[0],
