@@ -594,20 +594,6 @@ pub fn align(cmd: &[f64], meas: &[f64], ts: f64) -> Option<(Vec<f64>, f64, f64)>
     };
     let lag = (l as f64 + frac) * ts;
     // The command at the measurement's sample times.
-    let last = *cmd.last()?;
-    let out: Vec<f64> = (0..n)
-        .map(|k| {
-            let x = k as f64 - (l as f64 + frac);
-            if x <= 0.0 {
-                cmd[0]
-            } else if x >= (cmd.len() - 1) as f64 {
-                last
-            } else {
-                let i = x.floor() as usize;
-                let f = x - i as f64;
-                cmd[i] + (cmd[i + 1] - cmd[i]) * f
-            }
-        })
-        .collect();
+    let out = shift(cmd, l as f64 + frac, n);
     Some((out, lag, c0.signum()))
 }

@@ -227,16 +227,13 @@ fn sign(v: f64) -> f64 {
 }
 
 /// The projected fit at (ω, ζ): linear parameters and the residual sum of squares.
-fn project(d: &AxisData, r: &Responses, friction: bool) -> (Vector3<f64>, f64) {
+fn project(d: &AxisData, r: &Responses) -> (Vector3<f64>, f64) {
     let mut a = Matrix3::zeros();
     let mut b = Vector3::zeros();
     for i in 0..d.meas.len() {
-        let x = Vector3::new(r.u[i], if friction { r.f[i] } else { 0.0 }, 1.0);
+        let x = Vector3::new(r.u[i], r.f[i], 1.0);
         a += x * x.transpose();
         b += x * d.meas[i];
-    }
-    if !friction {
-        a[(1, 1)] = 1.0;
     }
     let theta = match a.cholesky() {
         Some(ch) => ch.solve(&b),
@@ -299,8 +296,12 @@ pub fn excited_band(s: &CrossSpectra) -> Option<(f64, f64)> {
 /// 1 % steps in frequency (2–250 Hz) and damping ratios 0.01–0.3. Global, so the
 /// time-domain fit starts in the right valley.
 pub fn initial_guess(d: &AxisData) -> Option<(f64, f64)> {
-    let s = frequency_response(d);
-    let (lo, hi) = excited_band(&s)?;
+    initial_guess_from(&frequency_response(d))
+}
+
+/// [`initial_guess`] from an axis' measured frequency response ([`frequency_response`]).
+pub fn initial_guess_from(s: &CrossSpectra) -> Option<(f64, f64)> {
+    let (lo, hi) = excited_band(s)?;
     let bins: Vec<(f64, rustfft::num_complex::Complex64, f64)> = (0..s.freq_hz.len())
         .filter(|&i| {
             let f = s.freq_hz[i];
@@ -358,7 +359,6 @@ pub fn fit_axis(d: &AxisData, f0_hz: f64, zeta0: f64) -> Result<AxisFit, FitErro
     if n < 100 || d.cmd_mm.len() != n {
         return Err(FitError::Data(format!("{n} samples are too few to fit")));
     }
-    let friction = true;
     let new_buf = || Responses {
         u: Vec::new(),
         f: Vec::new(),
@@ -367,7 +367,7 @@ pub fn fit_axis(d: &AxisData, f0_hz: f64, zeta0: f64) -> Result<AxisFit, FitErro
     let clamp_zeta = |z: f64| z.clamp(1e-4, 0.95);
     let eval = |p: [f64; 2], phi_sign: f64, r: &mut Responses| {
         responses(d, p[0].exp(), clamp_zeta(p[1]), phi_sign, r);
-        project(d, r, friction)
+        project(d, r)
     };
     let friction_of = |th: &Vector3<f64>| {
         if th[0] != 0.0 {
@@ -459,40 +459,35 @@ fn finish(
     r: &mut Responses,
     phi_sign: f64,
 ) -> Result<AxisFit, FitError> {
-    let friction = true;
     let n = d.meas.len();
     // Full Jacobian over (ln ω, ζ, g, gφ, b), θ held for the first two columns.
     responses(d, p[0].exp(), p[1], phi_sign, r);
     let model = |r: &Responses, i: usize| theta[0] * r.u[i] + theta[1] * r.f[i] + theta[2];
     let base: Vec<f64> = (0..n).map(|i| model(r, i)).collect();
-    let cols_lin = (r.u.clone(), r.f.clone());
+    let mut scratch = Responses {
+        u: Vec::new(),
+        f: Vec::new(),
+    };
+    let h = 1e-5;
     let mut jac_nl = [vec![0.0; n], vec![0.0; n]];
     for (j, col) in jac_nl.iter_mut().enumerate() {
-        let h = 1e-5;
         let mut q = p;
         q[j] += h;
-        responses(d, q[0].exp(), q[1], phi_sign, r);
+        responses(d, q[0].exp(), q[1], phi_sign, &mut scratch);
         for i in 0..n {
-            col[i] = (model(r, i) - base[i]) / h;
+            col[i] = (model(&scratch, i) - base[i]) / h;
         }
     }
     let mut jtj = SMatrix::<f64, 5, 5>::zeros();
     for i in 0..n {
-        let g = SVector::<f64, 5>::from([
-            jac_nl[0][i],
-            jac_nl[1][i],
-            cols_lin.0[i],
-            if friction { cols_lin.1[i] } else { 0.0 },
-            1.0,
-        ]);
+        let g = SVector::<f64, 5>::from([jac_nl[0][i], jac_nl[1][i], r.u[i], r.f[i], 1.0]);
         jtj += g * g.transpose();
     }
-    if !friction {
-        jtj[(3, 3)] = 1.0;
-    }
     let sigma2 = rss / (n as f64 - 5.0).max(1.0);
+    // Diagonal of σ²(JᵀJ)⁻¹ by solves with the one Cholesky factor.
+    let ch = jtj.cholesky();
     let var = |k: usize| -> f64 {
-        match jtj.cholesky() {
+        match &ch {
             Some(ch) => {
                 let mut e = SVector::<f64, 5>::zeros();
                 e[k] = 1.0;

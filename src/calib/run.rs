@@ -8,7 +8,7 @@ use serde::Serialize;
 
 use super::data::{self, ClockInfo, DataError, Format, KlipperTest, Orientation};
 use super::fit::{self, AxisData, AxisFit, Channel};
-use super::spectrum;
+use super::spectrum::{self, CrossSpectra};
 use crate::plan::{self, PlanError, Sample};
 use crate::profile::Profile;
 
@@ -265,14 +265,16 @@ pub fn fit_recording(
                 }
             }
             let mut start = None;
-            if let Some((f0, z0)) = fit::initial_guess(&d) {
-                lag += phase_delay_s(&d, f0, z0);
+            let s0 = fit::frequency_response(&d);
+            if let Some((f0, z0)) = fit::initial_guess_from(&s0) {
+                lag += phase_delay_s(&s0, f0, z0);
                 d.cmd_mm = command_at(lag);
                 // Against the fitted model, once more: `identify` then refits from there.
+                let s1 = fit::frequency_response(&d);
                 if let Some(fit) =
-                    fit::initial_guess(&d).and_then(|(f, z)| fit::fit_axis(&d, f, z).ok())
+                    fit::initial_guess_from(&s1).and_then(|(f, z)| fit::fit_axis(&d, f, z).ok())
                 {
-                    let delta = phase_delay_s(&d, fit.frequency_hz, fit.damping_ratio);
+                    let delta = phase_delay_s(&s1, fit.frequency_hz, fit.damping_ratio);
                     if delta.abs() > 0.01 * ts {
                         lag += delta;
                         d.cmd_mm = command_at(lag);
@@ -306,9 +308,8 @@ pub fn fit_recording(
 /// The command's extra delay against the measurement (s): the shift that best aligns the
 /// measured frequency response's phase with the model's (coherence-weighted, robust to
 /// phase wrapping: minimises Σ w·(1 − cos(φ_measured − φ_model + ωΔ))).
-fn phase_delay_s(d: &AxisData, f_n: f64, zeta: f64) -> f64 {
-    let s = fit::frequency_response(d);
-    let Some((lo, hi)) = fit::excited_band(&s) else {
+fn phase_delay_s(s: &CrossSpectra, f_n: f64, zeta: f64) -> f64 {
+    let Some((lo, hi)) = fit::excited_band(s) else {
         return 0.0;
     };
     let bins: Vec<(f64, f64, f64)> = (0..s.freq_hz.len())
@@ -364,7 +365,7 @@ fn identify(
             "axis {name}: the command does not move: no motion to identify the axis from"
         )));
     };
-    let Some((f0, z0)) = start.or_else(|| fit::initial_guess(&d)) else {
+    let Some((f0, z0)) = start.or_else(|| fit::initial_guess_from(&s)) else {
         return Err(RunError::Unidentifiable(format!(
             "axis {name}: the measured response does not follow the command (coherence below 0.5 everywhere the command excites, {lo:.0}–{hi:.0} Hz): a recording of another axis, or of no motion?"
         )));
