@@ -384,4 +384,29 @@ fn verify_names_line_column_and_rule_and_tolerates_what_the_original_has() {
         .stdout(predicate::str::contains(
             "0 refused, 0 stretched, 1 stretched as in the original (passed)",
         ));
+    // A zero-length move with a trace of extrusion at a travel feed (an extruder-only move
+    // over its speed limit): the shaper writes it without its X/Y words; still the
+    // original's line.
+    let original = write(
+        dir.path(),
+        "orig2.gcode",
+        "G90\nM83\nG1 X20 Y20 F12000\nG1 X20 Y20 E.00001\n",
+    );
+    let shaped = write(
+        dir.path(),
+        "shaped2.gcode",
+        "G90\nM83\nG1 X20 Y20 F12000\nG1 E.00001\n",
+    );
+    bin()
+        .arg("verify")
+        .arg(&shaped)
+        .arg("--profile")
+        .arg(&profile)
+        .arg("--original")
+        .arg(&original)
+        .assert()
+        .success()
+        .stdout(predicate::str::contains(
+            "1 stretched as in the original (passed)",
+        ));
 }

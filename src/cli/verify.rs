@@ -22,8 +22,9 @@ pub struct VerifyArgs {
     #[arg(long, value_name = "P.json")]
     profile: Option<PathBuf>,
     /// The file INPUT was shaped from: a line the firmware would slow down (not refuse)
-    /// that is copied unchanged from it is tolerated, since the original runs it the same
-    /// way (the main job checks its output so).
+    /// that is copied unchanged from it (or, for a zero-length G0/G1, without its X/Y
+    /// words) is tolerated, since the original runs it the same way (the main job checks
+    /// its output so).
     #[arg(long, value_name = "ORIGINAL.gcode")]
     original: Option<PathBuf>,
     /// Print the report as JSON (to stdout, or to FILE with --json=FILE).
@@ -53,6 +54,9 @@ pub fn run(args: VerifyArgs) -> anyhow::Result<()> {
                 .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?
             {
                 lines.insert(bytes.to_vec());
+                // A zero-length G0/G1 is written without its X/Y words (the head stays
+                // where the shaped command holds it): the same move for the firmware.
+                lines.insert(crate::shape::without_xy_words(bytes).into_owned());
             }
             lines
         }

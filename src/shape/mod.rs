@@ -1432,7 +1432,7 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
 /// The line without its X and Y words (a move without x/y motion whose X/Y repeat the
 /// path position: written as it is, they would pull the head from the shaped command's
 /// position back to the path). Lines without X/Y come back unchanged.
-fn without_xy_words(bytes: &[u8]) -> std::borrow::Cow<'_, [u8]> {
+pub fn without_xy_words(bytes: &[u8]) -> std::borrow::Cow<'_, [u8]> {
     let mut st = Statement::default();
     if lex_line(bytes, &mut st).is_err()
         || !matches!(st.code(), Some((b'G', 0 | 1, None)))
