@@ -97,6 +97,8 @@ pub struct ClockInfo {
     /// Command clock relative to the recording's (s): the command's t = 0 is at this time
     /// of the recording (0 for §4 recordings, whose columns share a clock).
     pub offset_s: f64,
+    /// Standard error of `offset_s` where the fit determined it (s; 0 otherwise).
+    pub offset_se_s: f64,
 }
 
 fn check_clipping(name: &str, v: &[f64]) -> Result<(), DataError> {
@@ -141,6 +143,7 @@ pub fn native_axes(
         sample_rate_hz: 1.0 / ts,
         jitter_rms_s: jitter,
         offset_s: 0.0,
+        offset_se_s: 0.0,
     };
     if (n as f64 - 1.0) * ts < 1.0 {
         return Err(DataError::Unusable(format!(
@@ -330,6 +333,7 @@ pub fn klipper_projection(
             sample_rate_hz: 1.0 / ts,
             jitter_rms_s: jitter,
             offset_s: 0.0,
+            offset_se_s: 0.0,
         },
         Orientation {
             gravity_dir: [gdir[0], gdir[1], gdir[2]],

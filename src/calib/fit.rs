@@ -21,7 +21,7 @@
 // Loops run over several sample arrays at once; an index reads best there.
 #![allow(clippy::needless_range_loop)]
 
-use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
+use nalgebra::{Cholesky, Matrix3, SMatrix, SVector, Vector3, U3};
 
 use super::spectrum::{hann, welch, CrossSpectra};
 use crate::model::DiscreteAxis;
@@ -72,6 +72,11 @@ pub struct AxisFit {
     pub damping_ratio: f64,
     /// See `damping_ratio`.
     pub damping_ratio_se: f64,
+    /// The clock offset fitted beyond the command given (s; 0 when not fitted) and its
+    /// standard error.
+    pub clock_offset_s: f64,
+    /// See `clock_offset_s`.
+    pub clock_offset_se_s: f64,
     /// Coulomb friction per unit mass φ = F/m (mm/s²) and its standard error.
     pub friction_per_mass_mm_s2: f64,
     /// See `friction_per_mass_mm_s2`.
@@ -100,7 +105,8 @@ pub enum FitError {
     Data(String),
 }
 
-/// Outputs of the model at (ω, ζ): the two regressors and the linear response's velocity.
+/// Outputs of the model at (ω, ζ): the two regressors.
+#[derive(Default)]
 struct Responses {
     /// Channel response to the command.
     u: Vec<f64>,
@@ -110,7 +116,14 @@ struct Responses {
 
 /// `phi_sign_mm_s2`: the friction per mass whose effect on the velocity decides the
 /// friction force's sign (the previous estimate; 0 = the linear response's velocity).
-fn responses(d: &AxisData, omega: f64, zeta: f64, phi_sign_mm_s2: f64, r: &mut Responses) {
+fn responses(
+    d: &AxisData,
+    cmd_mm: &[f64],
+    omega: f64,
+    zeta: f64,
+    phi_sign_mm_s2: f64,
+    r: &mut Responses,
+) {
     let model = AxisModel {
         mass_kg: 1.0,
         damping_kg_s: 2.0 * zeta * omega,
@@ -123,16 +136,16 @@ fn responses(d: &AxisData, omega: f64, zeta: f64, phi_sign_mm_s2: f64, r: &mut R
     let (a0, a1, b0, b1) = (g0[0], g0[1], g1[0], g1[1]);
     let (c, k) = (model.damping_kg_s, model.stiffness_kg_s2);
     let inv_k = 1.0 / k;
-    let u = &d.cmd_mm;
+    let u = cmd_mm;
     let n = u.len();
-    let ts = d.ts_s;
-    let inv_ts = 1.0 / ts;
+    let inv_ts = 1.0 / d.ts_s;
     let acc = d.channel == Channel::Acc;
     let phi_s = phi_sign_mm_s2;
     r.u.clear();
     r.f.clear();
     r.u.resize(n, 0.0);
     r.f.resize(n, 0.0);
+    let (out_u, out_f) = (&mut r.u[..n], &mut r.f[..n]);
     // Velocity change over one interval per unit friction force (per unit mass).
     let b_unit = a1 * inv_k;
     let b = phi_s * b_unit;
@@ -145,11 +158,11 @@ fn responses(d: &AxisData, omega: f64, zeta: f64, phi_sign_mm_s2: f64, r: &mut R
         let (y1, v1) = if last {
             (y, v)
         } else {
+            // The command's terms do not depend on the state: added last, they leave the
+            // recursion's critical path one product and two sums.
             let slope = (u[i + 1] - u[i]) * inv_ts;
-            (
-                p00 * y + p01 * v + a0 * u[i] + b0 * slope,
-                p10 * y + p11 * v + a1 * u[i] + b1 * slope,
-            )
+            let (in_y, in_v) = (a0 * u[i] + b0 * slope, a1 * u[i] + b1 * slope);
+            (p00 * y + p01 * v + in_y, p10 * y + p11 * v + in_v)
         };
         // The friction force over the interval [i, i + 1] (a unit force −sgn(ẏ), ẏ the
         // velocity of the model with friction φ). Coulomb friction is set-valued at rest:
@@ -198,16 +211,19 @@ fn responses(d: &AxisData, omega: f64, zeta: f64, phi_sign_mm_s2: f64, r: &mut R
             } else {
                 0.5 * (u[i + 1] - u[i - 1]) * inv_ts
             };
-            r.u[i] = -c * v - k * (y - u[i]) + c * ud;
-            r.f[i] = w_here - c * vf - k * yf;
+            out_u[i] = (k * u[i] + c * ud) - (c * v + k * y);
+            out_f[i] = w_here - (c * vf + k * yf);
         } else {
-            r.u[i] = y;
-            r.f[i] = yf;
+            out_u[i] = y;
+            out_f[i] = yf;
         }
         if !last {
             // A constant force over the interval is the model's constant command w/ω².
             let cf = w_int * inv_k;
-            let (yf1, vf1) = (p00 * yf + p01 * vf + a0 * cf, p10 * yf + p11 * vf + a1 * cf);
+            let (yf1, vf1) = (
+                p00 * yf + (p01 * vf + a0 * cf),
+                p10 * yf + (p11 * vf + a1 * cf),
+            );
             // States decaying at rest would become subnormal (100× slower arithmetic).
             let flush = |x: f64| if x.abs() < 1e-150 { 0.0 } else { x };
             (y, v, yf, vf) = (y1, flush(v1), flush(yf1), flush(vf1));
@@ -226,25 +242,35 @@ fn sign(v: f64) -> f64 {
     }
 }
 
-/// The projected fit at (ω, ζ): linear parameters and the residual sum of squares.
-fn project(d: &AxisData, r: &Responses) -> (Vector3<f64>, f64) {
-    let mut a = Matrix3::zeros();
-    let mut b = Vector3::zeros();
-    for i in 0..d.meas.len() {
-        let x = Vector3::new(r.u[i], r.f[i], 1.0);
-        a += x * x.transpose();
-        b += x * d.meas[i];
+/// The projected fit at (ω, ζ): linear parameters (g, g·φ, b), the residual sum of
+/// squares, and the Cholesky factor of the regressors' normal matrix.
+fn project(meas: &[f64], r: &Responses) -> (Vector3<f64>, f64, Option<Cholesky<f64, U3>>) {
+    let n = meas.len();
+    let (ru, rf) = (&r.u[..n], &r.f[..n]);
+    let (mut suu, mut suf, mut sff, mut su, mut sf) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    let (mut sum, mut sfm, mut sm) = (0.0, 0.0, 0.0);
+    for i in 0..n {
+        let (x, w, m) = (ru[i], rf[i], meas[i]);
+        suu += x * x;
+        suf += x * w;
+        sff += w * w;
+        su += x;
+        sf += w;
+        sum += x * m;
+        sfm += w * m;
+        sm += m;
     }
-    let theta = match a.cholesky() {
-        Some(ch) => ch.solve(&b),
-        None => return (Vector3::zeros(), f64::INFINITY),
+    let a = Matrix3::new(suu, suf, su, suf, sff, sf, su, sf, n as f64);
+    let Some(ch) = a.cholesky() else {
+        return (Vector3::zeros(), f64::INFINITY, None);
     };
+    let theta = ch.solve(&Vector3::new(sum, sfm, sm));
     let mut rss = 0.0;
-    for i in 0..d.meas.len() {
-        let e = d.meas[i] - theta[0] * r.u[i] - theta[1] * r.f[i] - theta[2];
+    for i in 0..n {
+        let e = meas[i] - theta[0] * ru[i] - theta[1] * rf[i] - theta[2];
         rss += e * e;
     }
-    (theta, rss)
+    (theta, rss, Some(ch))
 }
 
 /// The measured frequency response of an axis: H1 from the commanded acceleration (or
@@ -348,26 +374,36 @@ pub fn initial_guess_from(s: &CrossSpectra) -> Option<(f64, f64)> {
     best.map(|(f, z, _)| (f, z))
 }
 
-/// Fits the axis starting from `f0_hz`, `zeta0`.
+/// The command delayed by a further clock offset (s) than `AxisData::cmd_mm`, on the
+/// measurement's samples: lets [`fit_axis`] fit the offset between two clocks.
+pub type Retime<'a> = &'a (dyn Fn(f64) -> Vec<f64> + Sync);
+
+/// Fits the axis starting from `f0_hz`, `zeta0`; with `retime`, the clock offset between
+/// command and measurement is a parameter too (starting at 0, i.e. at `d.cmd_mm`).
 ///
 /// The friction force's sign follows the velocity the friction itself changes: the first
 /// steps take the linear response's velocity, then every accepted step re-simulates with
 /// the friction just found (a fixed point, reached when the friction settles and the step
 /// is negligible).
-pub fn fit_axis(d: &AxisData, f0_hz: f64, zeta0: f64) -> Result<AxisFit, FitError> {
+///
+/// Jacobian: forward differences of the projected model in ln ω and ζ (the two runs in
+/// parallel); the offset's column is the model's time derivative (shifting the command
+/// shifts the response of a time-invariant model), with the regressors projected out.
+pub fn fit_axis(
+    d: &AxisData,
+    f0_hz: f64,
+    zeta0: f64,
+    retime: Option<Retime>,
+) -> Result<AxisFit, FitError> {
     let n = d.meas.len();
     if n < 100 || d.cmd_mm.len() != n {
         return Err(FitError::Data(format!("{n} samples are too few to fit")));
     }
-    let new_buf = || Responses {
-        u: Vec::new(),
-        f: Vec::new(),
-    };
-    let (mut r, mut scratch) = (new_buf(), new_buf());
+    let np = if retime.is_some() { 3 } else { 2 };
     let clamp_zeta = |z: f64| z.clamp(1e-4, 0.95);
-    let eval = |p: [f64; 2], phi_sign: f64, r: &mut Responses| {
-        responses(d, p[0].exp(), clamp_zeta(p[1]), phi_sign, r);
-        project(d, r)
+    let eval = |cmd: &[f64], p: [f64; 3], phi_sign: f64, r: &mut Responses| {
+        responses(d, cmd, p[0].exp(), clamp_zeta(p[1]), phi_sign, r);
+        project(&d.meas, r)
     };
     let friction_of = |th: &Vector3<f64>| {
         if th[0] != 0.0 {
@@ -376,120 +412,163 @@ pub fn fit_axis(d: &AxisData, f0_hz: f64, zeta0: f64) -> Result<AxisFit, FitErro
             0.0
         }
     };
-    let mut p = [(std::f64::consts::TAU * f0_hz).ln(), clamp_zeta(zeta0)];
+    let (mut r, mut sa, mut sb) = (
+        Responses::default(),
+        Responses::default(),
+        Responses::default(),
+    );
+    let mut cmd = d.cmd_mm.clone();
+    let mut p = [(std::f64::consts::TAU * f0_hz).ln(), clamp_zeta(zeta0), 0.0];
     let mut phi_sign = 0.0;
-    let (mut theta, mut rss) = eval(p, phi_sign, &mut r);
+    let (mut theta, mut rss, mut chol) = eval(&cmd, p, phi_sign, &mut r);
     let mut lambda = 1e-3;
     let mut iterations = 0;
-    let steps = [1e-4, 1e-4];
+    let h = 1e-4;
     let mut base = vec![0.0; n];
-    let mut jac0 = vec![0.0; n];
+    // Columns of the Jacobian: projected (for the steps) and with θ held (for the errors).
+    let mut jac = [vec![0.0; n], vec![0.0; n], vec![0.0; n]];
+    let mut jtj_full = SMatrix::<f64, 6, 6>::identity();
     for _ in 0..60 {
         iterations += 1;
-        // Residual and its Jacobian by forward differences of the projected model.
         for i in 0..n {
             base[i] = theta[0] * r.u[i] + theta[1] * r.f[i] + theta[2];
         }
-        let mut q = p;
-        q[0] += steps[0];
-        let (th, _) = eval(q, phi_sign, &mut scratch);
-        for i in 0..n {
-            jac0[i] = (th[0] * scratch.u[i] + th[1] * scratch.f[i] + th[2] - base[i]) / steps[0];
+        let (qa, qb) = ([p[0] + h, p[1], p[2]], [p[0], p[1] + h, p[2]]);
+        let ((tha, _, _), (thb, _, _)) = rayon::join(
+            || eval(&cmd, qa, phi_sign, &mut sa),
+            || eval(&cmd, qb, phi_sign, &mut sb),
+        );
+        let mut held = [vec![0.0; n], vec![0.0; n]];
+        for (k, (th, s)) in [(tha, &sa), (thb, &sb)].into_iter().enumerate() {
+            for i in 0..n {
+                let m_held = theta[0] * s.u[i] + theta[1] * s.f[i] + theta[2];
+                jac[k][i] = (th[0] * s.u[i] + th[1] * s.f[i] + th[2] - base[i]) / h;
+                held[k][i] = (m_held - base[i]) / h;
+            }
         }
-        let mut q = p;
-        q[1] += steps[1];
-        let (th, _) = eval(q, phi_sign, &mut scratch);
-        let mut jtj = nalgebra::Matrix2::zeros();
-        let mut jtr = nalgebra::Vector2::zeros();
+        if np == 3 {
+            // ∂model/∂offset = −d(model)/dt, then the regressors projected out.
+            let inv2 = 0.5 / d.ts_s;
+            for i in 0..n {
+                let (lo, hi) = (i.saturating_sub(1), (i + 1).min(n - 1));
+                jac[2][i] = -(base[hi] - base[lo]) * inv2 * 2.0 / (hi - lo) as f64;
+            }
+            if let Some(ch) = &chol {
+                let mut xtj = Vector3::zeros();
+                for i in 0..n {
+                    xtj += Vector3::new(r.u[i], r.f[i], 1.0) * jac[2][i];
+                }
+                let c = ch.solve(&xtj);
+                let full = jac[2].clone();
+                for i in 0..n {
+                    jac[2][i] = full[i] - (c[0] * r.u[i] + c[1] * r.f[i] + c[2]);
+                }
+                // Held column: the unprojected derivative.
+                jtj_full = normal_matrix(&held, Some(&full), &r);
+            }
+        } else {
+            jtj_full = normal_matrix(&held, None, &r);
+        }
+        let mut jtj = Matrix3::zeros();
+        let mut jtr = Vector3::zeros();
         for i in 0..n {
-            let j1 = (th[0] * scratch.u[i] + th[1] * scratch.f[i] + th[2] - base[i]) / steps[1];
+            let g = Vector3::new(jac[0][i], jac[1][i], if np == 3 { jac[2][i] } else { 0.0 });
             let e = d.meas[i] - base[i];
-            let g = nalgebra::Vector2::new(jac0[i], j1);
             jtj += g * g.transpose();
             jtr += g * e;
+        }
+        if np == 2 {
+            jtj[(2, 2)] = 1.0;
         }
         let mut step = None;
         for _ in 0..12 {
             let mut m = jtj;
-            m[(0, 0)] *= 1.0 + lambda;
-            m[(1, 1)] *= 1.0 + lambda;
+            for k in 0..np {
+                m[(k, k)] *= 1.0 + lambda;
+            }
             let Some(ch) = m.cholesky() else {
                 lambda *= 10.0;
                 continue;
             };
             let dp = ch.solve(&jtr);
-            let q = [p[0] + dp[0], clamp_zeta(p[1] + dp[1])];
-            let (th, rss_q) = eval(q, phi_sign, &mut scratch);
+            let q = [p[0] + dp[0], clamp_zeta(p[1] + dp[1]), p[2] + dp[2]];
+            let cmd_q = match retime {
+                Some(rt) if dp[2] != 0.0 => Some(rt(q[2])),
+                _ => None,
+            };
+            let (th, rss_q, ch_q) = eval(cmd_q.as_deref().unwrap_or(&cmd), q, phi_sign, &mut sa);
             if rss_q < rss {
-                step = Some((q, th, rss_q, dp));
+                step = Some((q, th, rss_q, ch_q, dp, cmd_q));
                 break;
             }
             lambda *= 10.0;
         }
-        let Some((q, th, rss_q, dp)) = step else {
+        let Some((q, th, rss_q, ch_q, dp, cmd_q)) = step else {
             break;
         };
-        let small = (rss - rss_q) < 1e-9 * rss || (dp[0].abs() < 1e-7 && dp[1].abs() < 1e-7);
+        let small = (rss - rss_q) < 1e-9 * rss
+            || (dp[0].abs() < 1e-7 && dp[1].abs() < 1e-7 && dp[2].abs() < 1e-8);
         p = q;
+        if let Some(c) = cmd_q {
+            cmd = c;
+        }
         lambda = (lambda * 0.3).max(1e-9);
         let phi_new = friction_of(&th);
         let settled = (phi_new - phi_sign).abs() <= 0.01 * phi_new.max(1e-9) + 1e-6;
         if settled {
-            std::mem::swap(&mut r, &mut scratch);
-            theta = th;
-            rss = rss_q;
+            std::mem::swap(&mut r, &mut sa);
+            (theta, rss, chol) = (th, rss_q, ch_q);
             if small {
                 break;
             }
         } else {
             // Re-simulate with the friction found: the objective moves with it.
             phi_sign = phi_new;
-            (theta, rss) = eval(p, phi_sign, &mut r);
+            (theta, rss, chol) = eval(&cmd, p, phi_sign, &mut r);
         }
     }
-    finish(d, p, theta, rss, iterations, &mut r, phi_sign)
+    Ok(finish(d, p, theta, rss, iterations, np, &jtj_full))
+}
+
+/// Σ gᵀg over the samples, g = (∂/∂ln ω, ∂/∂ζ, ∂/∂offset, u-response, friction
+/// response, 1), θ held; without an offset its row and column are the identity's.
+fn normal_matrix(held: &[Vec<f64>; 2], offset: Option<&Vec<f64>>, r: &Responses) -> SMatrix<f64, 6, 6> {
+    let n = held[0].len();
+    let mut m = SMatrix::<f64, 6, 6>::zeros();
+    for i in 0..n {
+        let g = SVector::<f64, 6>::from([
+            held[0][i],
+            held[1][i],
+            offset.map_or(0.0, |o| o[i]),
+            r.u[i],
+            r.f[i],
+            1.0,
+        ]);
+        m += g * g.transpose();
+    }
+    if offset.is_none() {
+        m[(2, 2)] = 1.0;
+    }
+    m
 }
 
 fn finish(
     d: &AxisData,
-    p: [f64; 2],
+    p: [f64; 3],
     theta: Vector3<f64>,
     rss: f64,
     iterations: u32,
-    r: &mut Responses,
-    phi_sign: f64,
-) -> Result<AxisFit, FitError> {
+    nonlinear: usize,
+    jtj: &SMatrix<f64, 6, 6>,
+) -> AxisFit {
     let n = d.meas.len();
-    // Full Jacobian over (ln ω, ζ, g, gφ, b), θ held for the first two columns.
-    responses(d, p[0].exp(), p[1], phi_sign, r);
-    let model = |r: &Responses, i: usize| theta[0] * r.u[i] + theta[1] * r.f[i] + theta[2];
-    let base: Vec<f64> = (0..n).map(|i| model(r, i)).collect();
-    let mut scratch = Responses {
-        u: Vec::new(),
-        f: Vec::new(),
-    };
-    let h = 1e-5;
-    let mut jac_nl = [vec![0.0; n], vec![0.0; n]];
-    for (j, col) in jac_nl.iter_mut().enumerate() {
-        let mut q = p;
-        q[j] += h;
-        responses(d, q[0].exp(), q[1], phi_sign, &mut scratch);
-        for i in 0..n {
-            col[i] = (model(&scratch, i) - base[i]) / h;
-        }
-    }
-    let mut jtj = SMatrix::<f64, 5, 5>::zeros();
-    for i in 0..n {
-        let g = SVector::<f64, 5>::from([jac_nl[0][i], jac_nl[1][i], r.u[i], r.f[i], 1.0]);
-        jtj += g * g.transpose();
-    }
-    let sigma2 = rss / (n as f64 - 5.0).max(1.0);
+    let sigma2 = rss / (n as f64 - (nonlinear + 3) as f64).max(1.0);
     // Diagonal of σ²(JᵀJ)⁻¹ by solves with the one Cholesky factor.
     let ch = jtj.cholesky();
     let var = |k: usize| -> f64 {
         match &ch {
             Some(ch) => {
-                let mut e = SVector::<f64, 5>::zeros();
+                let mut e = SVector::<f64, 6>::zeros();
                 e[k] = 1.0;
                 (ch.solve(&e)[k] * sigma2).max(0.0)
             }
@@ -502,31 +581,31 @@ fn finish(
     let var_meas = d.meas.iter().map(|m| (m - mean).powi(2)).sum::<f64>() / n as f64;
     let g = theta[0];
     let phi = if g != 0.0 { theta[1] / g } else { 0.0 };
-    Ok(AxisFit {
+    AxisFit {
         frequency_hz: f,
         frequency_se_hz: f * var(0).sqrt(),
         damping_ratio: p[1],
         damping_ratio_se: var(1).sqrt(),
+        clock_offset_s: p[2],
+        clock_offset_se_s: if nonlinear == 3 { var(2).sqrt() } else { 0.0 },
         friction_per_mass_mm_s2: phi,
-        friction_per_mass_se_mm_s2: var(3).sqrt() / g.abs().max(1e-12),
+        friction_per_mass_se_mm_s2: var(4).sqrt() / g.abs().max(1e-12),
         sensor_gain: g,
-        sensor_gain_se: var(2).sqrt(),
+        sensor_gain_se: var(3).sqrt(),
         sensor_bias: theta[2],
         residual_rms: (rss / n as f64).sqrt(),
         variance_accounted_pct: 100.0 * (1.0 - rss / n as f64 / var_meas.max(f64::MIN_POSITIVE)),
         samples: n,
         iterations,
-    })
+    }
 }
 
 /// Measured minus fitted, per sample.
 pub fn residual(d: &AxisData, fit: &AxisFit) -> Vec<f64> {
-    let mut r = Responses {
-        u: Vec::new(),
-        f: Vec::new(),
-    };
+    let mut r = Responses::default();
     responses(
         d,
+        &d.cmd_mm,
         std::f64::consts::TAU * fit.frequency_hz,
         fit.damping_ratio,
         fit.friction_per_mass_mm_s2.max(0.0),
@@ -540,11 +619,8 @@ pub fn residual(d: &AxisData, fit: &AxisFit) -> Vec<f64> {
 
 /// The linear model's response (channel units, unit gain, no friction) at f_n, ζ.
 pub fn model_response(d: &AxisData, f_hz: f64, zeta: f64) -> Vec<f64> {
-    let mut r = Responses {
-        u: Vec::new(),
-        f: Vec::new(),
-    };
-    responses(d, std::f64::consts::TAU * f_hz, zeta, 0.0, &mut r);
+    let mut r = Responses::default();
+    responses(d, &d.cmd_mm, std::f64::consts::TAU * f_hz, zeta, 0.0, &mut r);
     r.u
 }
 
@@ -612,7 +688,7 @@ mod tests {
         };
         let (f0, z0) = initial_guess(&d).unwrap();
         assert!((f0 / f_n - 1.0).abs() < 0.05, "{f0}");
-        let fit = fit_axis(&d, f0, z0).unwrap();
+        let fit = fit_axis(&d, f0, z0, None).unwrap();
         assert!((fit.frequency_hz / f_n - 1.0).abs() < 0.002, "{fit:?}");
         assert!((fit.damping_ratio / zeta - 1.0).abs() < 0.03, "{fit:?}");
         // The simulator smooths the friction's sign near zero velocity: within 20 %.
@@ -622,5 +698,26 @@ mod tests {
         );
         assert!((fit.sensor_bias - 25.0).abs() < 2.0, "{fit:?}");
         assert!(fit.variance_accounted_pct > 99.0, "{fit:?}");
+    }
+}
+#[cfg(test)]
+mod timing_tmp {
+    use super::*;
+    #[test]
+    #[ignore]
+    fn time_responses() {
+        let n = 192_000;
+        let ts = 1.0 / 3200.0;
+        let cmd: Vec<f64> = (0..n).map(|i| (i as f64 * ts * 40.0).sin() * 0.01).collect();
+        let d = AxisData { ts_s: ts, t0_s: 0.0, cmd_mm: cmd.clone(), meas: cmd, channel: Channel::Acc };
+        let mut r = Responses::default();
+        for phi in [0.0, 100.0] {
+            let t = std::time::Instant::now();
+            for _ in 0..20 { responses(&d, &d.cmd_mm, 300.0, 0.07, phi, &mut r); }
+            let t1 = t.elapsed() / 20;
+            let t = std::time::Instant::now();
+            for _ in 0..20 { std::hint::black_box(project(&d.meas, &r)); }
+            eprintln!("phi {phi}: responses {:?} project {:?}", t1, t.elapsed() / 20);
+        }
     }
 }

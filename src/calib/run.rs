@@ -155,8 +155,11 @@ pub fn fit_recording(
             let (list, clock) = data::native_axes(path, o.axis)?;
             let mut errors = Vec::new();
             for (a, d) in list {
-                let cmd = "the recording's cmd column".to_string();
-                match identify(a, d, profile, clock, None, cmd, None) {
+                let prep = Prepared {
+                    command: "the recording's cmd column".to_string(),
+                    ..Prepared::default()
+                };
+                match identify(a, d, profile, clock, prep) {
                     Ok(r) => axes.push(r),
                     // Without --axis, an axis that only moved to park is left out.
                     Err(e) if o.axis.is_none() => errors.push(e.to_string()),
@@ -227,10 +230,6 @@ pub fn fit_recording(
                     None => data::shift(&cmd_own, lag / ts, n_meas),
                 }
             };
-            // The cross-correlation peak lags by the axis' own delay: refine the offset on
-            // the measured frequency response's phase against the model's (first with the
-            // guess from its magnitude, then with the fitted model).
-            let mut lag = lag;
             let mut d = AxisData {
                 ts_s: ts,
                 t0_s: clock.t_start_s,
@@ -242,15 +241,14 @@ pub fn fit_recording(
                 meas,
                 channel: Channel::Acc,
             };
-            // With the model guessed from the response's magnitude; `identify` re-checks the
-            // offset against the fitted model and refits if it moved.
             // The correlation of the command's acceleration with the measured one peaks late
             // by the axis' own delay (up to a quarter period near resonance): correlate the
             // measurement with the model's response instead, the mode taken from Klipper's
             // PSD peak and its half-power width.
-            let (kf, kp) = spectrum::klipper_psd(&d.meas, 1.0 / ts);
-            if let Some((fk, _, ik)) = spectrum::peak(&kf, &kp, 5.0, 200.0) {
-                let zk = spectrum::half_power_damping(&kf, &kp, ik)
+            let mut lag = lag;
+            let psd = spectrum::klipper_psd(&d.meas, 1.0 / ts);
+            if let Some((fk, _, ik)) = spectrum::peak(&psd.0, &psd.1, 5.0, 200.0) {
+                let zk = spectrum::half_power_damping(&psd.0, &psd.1, ik)
                     .unwrap_or(0.05)
                     .clamp(0.01, 0.3);
                 let predicted = fit::model_response(&d, fk, zk);
@@ -264,33 +262,30 @@ pub fn fit_recording(
                     }
                 }
             }
+            // Then the offset that aligns the measured response's phase with the model's
+            // guessed from its magnitude; the fit takes the offset from there as a parameter.
             let mut start = None;
             let s0 = fit::frequency_response(&d);
             if let Some((f0, z0)) = fit::initial_guess_from(&s0) {
                 lag += phase_delay_s(&s0, f0, z0);
                 d.cmd_mm = command_at(lag);
-                // Against the fitted model, once more: `identify` then refits from there.
-                let s1 = fit::frequency_response(&d);
-                if let Some(fit) =
-                    fit::initial_guess_from(&s1).and_then(|(f, z)| fit::fit_axis(&d, f, z).ok())
-                {
-                    let delta = phase_delay_s(&s1, fit.frequency_hz, fit.damping_ratio);
-                    if delta.abs() > 0.01 * ts {
-                        lag += delta;
-                        d.cmd_mm = command_at(lag);
-                    }
-                    start = Some((fit.frequency_hz, fit.damping_ratio));
-                }
+                start = Some((f0, z0));
             }
             clock.offset_s = clock.t_start_s + lag;
+            let retime = |delta: f64| command_at(lag + delta);
             axes.push(identify(
                 a,
                 d,
                 profile,
                 clock,
-                Some(orient),
-                describe,
-                start,
+                Prepared {
+                    orientation: Some(orient),
+                    command: describe,
+                    start,
+                    retime: Some(&retime),
+                    psd: Some(psd),
+                    frf: Some(s0),
+                },
             )?);
         }
     }
@@ -349,29 +344,56 @@ fn model_h(f_hz: f64, fn_hz: f64, zeta: f64, gain: f64) -> Complex64 {
     num / den * gain
 }
 
+/// What the caller knows already when it hands an axis to [`identify`].
+#[derive(Default)]
+struct Prepared<'a> {
+    /// The sensor's orientation (Klipper raw files).
+    orientation: Option<Orientation>,
+    /// What the command was.
+    command: String,
+    /// Starting (Hz, ζ) for the fit; else from the frequency response.
+    start: Option<(f64, f64)>,
+    /// Fit the clock offset too, re-timing the command with this.
+    retime: Option<fit::Retime<'a>>,
+    /// Klipper's PSD of the measured channel, if computed.
+    psd: Option<(Vec<f64>, Vec<f64>)>,
+    /// The frequency response with the command as given, if computed.
+    frf: Option<CrossSpectra>,
+}
+
 fn identify(
     a: usize,
-    d: AxisData,
+    mut d: AxisData,
     profile: &Profile,
-    clock: ClockInfo,
-    orientation: Option<Orientation>,
-    command: String,
-    start: Option<(f64, f64)>,
+    mut clock: ClockInfo,
+    prep: Prepared,
 ) -> Result<AxisReport, RunError> {
     let name = ["x", "y"][a];
-    let s = fit::frequency_response(&d);
+    let s = match prep.frf {
+        Some(s) => s,
+        None => fit::frequency_response(&d),
+    };
     let Some((lo, hi)) = fit::excited_band(&s) else {
         return Err(RunError::Unidentifiable(format!(
             "axis {name}: the command does not move: no motion to identify the axis from"
         )));
     };
-    let Some((f0, z0)) = start.or_else(|| fit::initial_guess_from(&s)) else {
+    let Some((f0, z0)) = prep.start.or_else(|| fit::initial_guess_from(&s)) else {
         return Err(RunError::Unidentifiable(format!(
             "axis {name}: the measured response does not follow the command (coherence below 0.5 everywhere the command excites, {lo:.0}–{hi:.0} Hz): a recording of another axis, or of no motion?"
         )));
     };
-    let fit = fit::fit_axis(&d, f0, z0)
+    let fit = fit::fit_axis(&d, f0, z0, prep.retime)
         .map_err(|e| RunError::Unidentifiable(format!("axis {name}: {e}")))?;
+    // The fitted clock offset: the command re-timed, the frequency response's phase
+    // turned by it (H1 of a command delayed by δ more is H1·e^{jωδ}).
+    let offset = fit.clock_offset_s;
+    if let (Some(rt), true) = (prep.retime, offset != 0.0) {
+        d.cmd_mm = rt(offset);
+        clock.offset_s += offset;
+    }
+    clock.offset_se_s = fit.clock_offset_se_s;
+    let turn = |i: usize| Complex64::from_polar(1.0, std::f64::consts::TAU * s.freq_hz[i] * offset);
     let f = fit.frequency_hz;
     // The resonance must lie where the command excites the axis, with a margin of a few
     // half-power bandwidths, or the sweep did not reach it.
@@ -412,7 +434,7 @@ fn identify(
     let frequency_response = (0..s.freq_hz.len())
         .filter(|&i| s.freq_hz[i] >= lo && s.freq_hz[i] <= f_top)
         .map(|i| {
-            let h = s.h1(i);
+            let h = s.h1(i) * turn(i);
             let hm = model_h(s.freq_hz[i], f, fit.damping_ratio, fit.sensor_gain);
             FrfPoint {
                 frequency_hz: s.freq_hz[i],
@@ -424,7 +446,10 @@ fn identify(
             }
         })
         .collect();
-    let (kf, kp) = spectrum::klipper_psd(&d.meas, 1.0 / d.ts_s);
+    let (kf, kp) = match prep.psd {
+        Some(p) => p,
+        None => spectrum::klipper_psd(&d.meas, 1.0 / d.ts_s),
+    };
     let kpeak = spectrum::peak(&kf, &kp, 5.0, 200.0);
     let half = kpeak.and_then(|(_, _, i)| spectrum::half_power_damping(&kf, &kp, i));
     let psd = kf
@@ -463,8 +488,10 @@ fn identify(
         residual_rms: fit.residual_rms,
         variance_accounted_pct: fit.variance_accounted_pct,
         method: format!(
-            "time-domain output-error fit of the FOH-discretised axis to the measured {} (variable projection: Levenberg–Marquardt on f and ζ; sensor gain, sensor bias and Coulomb friction by least squares), started from a grid fit of the measured H1 frequency response; command: {command}",
-            if d.channel == Channel::Acc { "acceleration" } else { "position" }
+            "time-domain output-error fit of the FOH-discretised axis to the measured {} (variable projection: Levenberg–Marquardt on f and ζ{}; sensor gain, sensor bias and Coulomb friction by least squares), started from a grid fit of the measured H1 frequency response; command: {}",
+            if d.channel == Channel::Acc { "acceleration" } else { "position" },
+            if prep.retime.is_some() { " and the clock offset" } else { "" },
+            prep.command
         ),
         friction_mn: fit.friction_per_mass_mm_s2 * m,
         damping_kg_s: 2.0 * fit.damping_ratio * w * m,
@@ -474,8 +501,8 @@ fn identify(
         half_power_damping_ratio: half,
         excited_band_hz: [lo, hi],
         clock,
-        orientation,
-        command,
+        orientation: prep.orientation,
+        command: prep.command,
         undetermined,
         frequency_response,
         psd,
