@@ -211,17 +211,60 @@ pub struct KlipperRaw {
     pub acc: Vec<[f64; 3]>,
 }
 
-/// Reads a Klipper raw accelerometer file (`#time,accel_x,accel_y,accel_z`, `%.6f` rows).
-pub fn read_klipper_raw(path: &Path) -> Result<KlipperRaw, DataError> {
-    let file = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|source| RecordingError::Io {
-        file: file.clone(),
-        source,
-    })?;
-    let mut t_s = Vec::new();
-    let mut acc = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        let line_no = i as u64 + 1;
+/// A decimal number as Klipper writes it (`%.6f`): an optional sign, digits, an optional
+/// point and digits. With at most 15 digits the value is an integer mantissa over a power
+/// of ten, both exact in f64, so one division rounds it correctly (Clinger's fast path);
+/// anything else (exponents, longer numbers, `nan`) goes to the standard parser.
+fn parse_number(s: &str) -> Option<f64> {
+    let b = s.as_bytes();
+    let (neg, digits) = match b.first() {
+        Some(b'-') => (true, &b[1..]),
+        Some(b'+') => (false, &b[1..]),
+        _ => (false, b),
+    };
+    let (mut mantissa, mut count, mut frac, mut point) = (0u64, 0u32, 0i32, false);
+    for &c in digits {
+        match c {
+            b'0'..=b'9' => {
+                mantissa = mantissa * 10 + u64::from(c - b'0');
+                count += 1;
+                frac += i32::from(point);
+            }
+            b'.' if !point => point = true,
+            _ => return s.parse::<f64>().ok().filter(|x| x.is_finite()),
+        }
+        if count > 15 {
+            return s.parse::<f64>().ok().filter(|x| x.is_finite());
+        }
+    }
+    if count == 0 {
+        return None;
+    }
+    const POW10: [f64; 16] = [
+        1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11, 1e12, 1e13, 1e14, 1e15,
+    ];
+    let v = mantissa as f64 / POW10[frac as usize];
+    Some(if neg { -v } else { v })
+}
+
+/// One chunk of a raw file parsed: its rows, and how many lines it had.
+struct RawChunk {
+    t_s: Vec<f64>,
+    acc: Vec<[f64; 3]>,
+    lines: u64,
+    /// The first bad line: (line within the chunk, 1-based column, message).
+    error: Option<(u64, u64, String)>,
+}
+
+fn parse_raw_chunk(text: &str) -> RawChunk {
+    let mut c = RawChunk {
+        t_s: Vec::with_capacity(text.len() / 48),
+        acc: Vec::with_capacity(text.len() / 48),
+        lines: 0,
+        error: None,
+    };
+    for line in text.split_terminator('\n') {
+        c.lines += 1;
         let l = line.trim();
         if l.is_empty() || l.starts_with('#') {
             continue;
@@ -229,35 +272,84 @@ pub fn read_klipper_raw(path: &Path) -> Result<KlipperRaw, DataError> {
         let mut v = [0.0; 4];
         let mut fields = l.split(',');
         for (k, slot) in v.iter_mut().enumerate() {
-            let f = fields.next().ok_or_else(|| RecordingError::At {
-                file: file.clone(),
-                line: line_no,
-                column: Some(k as u64 + 1),
-                message: "expected 4 fields: time,accel_x,accel_y,accel_z".into(),
-            })?;
-            *slot = f
-                .trim()
-                .parse::<f64>()
-                .ok()
-                .filter(|x| x.is_finite())
-                .ok_or_else(|| RecordingError::At {
-                    file: file.clone(),
-                    line: line_no,
-                    column: Some(k as u64 + 1),
-                    message: format!("not a number: {:?}", f.trim()),
-                })?;
+            let column = k as u64 + 1;
+            let Some(f) = fields.next() else {
+                c.error = Some((
+                    c.lines,
+                    column,
+                    "expected 4 fields: time,accel_x,accel_y,accel_z".into(),
+                ));
+                return c;
+            };
+            match parse_number(f.trim()) {
+                Some(x) => *slot = x,
+                None => {
+                    c.error = Some((c.lines, column, format!("not a number: {:?}", f.trim())));
+                    return c;
+                }
+            }
         }
-        if t_s.last().is_some_and(|&p| v[0] <= p) {
+        c.t_s.push(v[0]);
+        c.acc.push([v[1], v[2], v[3]]);
+    }
+    c
+}
+
+/// Reads a Klipper raw accelerometer file (`#time,accel_x,accel_y,accel_z`, `%.6f` rows),
+/// in chunks parsed in parallel.
+pub fn read_klipper_raw(path: &Path) -> Result<KlipperRaw, DataError> {
+    use rayon::prelude::*;
+    let file = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|source| RecordingError::Io {
+        file: file.clone(),
+        source,
+    })?;
+    // Chunks of about 1 MB, cut after a newline.
+    let mut cuts = vec![0usize];
+    while let Some(&last) = cuts.last() {
+        let want = last + (1 << 20);
+        if want >= text.len() {
+            break;
+        }
+        match text[want..].find('\n') {
+            Some(i) => cuts.push(want + i + 1),
+            None => break,
+        }
+    }
+    cuts.push(text.len());
+    let chunks: Vec<RawChunk> = cuts
+        .par_windows(2)
+        .map(|w| parse_raw_chunk(&text[w[0]..w[1]]))
+        .collect();
+    let mut t_s = Vec::with_capacity(chunks.iter().map(|c| c.t_s.len()).sum());
+    let mut acc = Vec::with_capacity(t_s.capacity());
+    let mut line_base = 0u64;
+    for c in chunks {
+        if let Some((line, column, message)) = c.error {
             return Err(RecordingError::At {
-                file: file.clone(),
-                line: line_no,
-                column: Some(1),
-                message: format!("time {} does not increase", v[0]),
+                file,
+                line: line_base + line,
+                column: Some(column),
+                message,
             }
             .into());
         }
-        t_s.push(v[0]);
-        acc.push([v[1], v[2], v[3]]);
+        // Rows are counted to give the line of a time that does not increase.
+        if let Some(k) = (0..c.t_s.len()).find(|&k| {
+            let prev = if k == 0 { t_s.last().copied() } else { Some(c.t_s[k - 1]) };
+            prev.is_some_and(|p| c.t_s[k] <= p)
+        }) {
+            return Err(RecordingError::At {
+                file,
+                line: row_line(&text, t_s.len() + k),
+                column: Some(1),
+                message: format!("time {} does not increase", c.t_s[k]),
+            }
+            .into());
+        }
+        line_base += c.lines;
+        t_s.extend_from_slice(&c.t_s);
+        acc.extend_from_slice(&c.acc);
     }
     if t_s.len() < 200 || t_s[t_s.len() - 1] - t_s[0] < 1.0 {
         return Err(DataError::Unusable(format!(
@@ -267,6 +359,23 @@ pub fn read_klipper_raw(path: &Path) -> Result<KlipperRaw, DataError> {
         )));
     }
     Ok(KlipperRaw { t_s, acc })
+}
+
+/// The 1-based line of data row `row` (0-based): found by scanning once more, only on
+/// the error path.
+fn row_line(text: &str, row: usize) -> u64 {
+    let mut seen = 0usize;
+    for (i, line) in text.split_terminator('\n').enumerate() {
+        let l = line.trim();
+        if l.is_empty() || l.starts_with('#') {
+            continue;
+        }
+        if seen == row {
+            return i as u64 + 1;
+        }
+        seen += 1;
+    }
+    0
 }
 
 /// The sensor's orientation found from the data.
@@ -487,35 +596,49 @@ pub fn shift(cmd: &[f64], lag_samples: f64, n: usize) -> Vec<f64> {
         .collect()
 }
 
+/// Sums of consecutive blocks of `d` samples.
+fn block_sums(v: &[f64], d: usize) -> Vec<f64> {
+    v.chunks(d).map(|c| c.iter().sum()).collect()
+}
+
 /// The shift (samples, fractional) within ±`max_lag` by which `model` must be delayed to
 /// match `meas` best, and the sign of the match: the largest |correlation| (an earlier
 /// alignment can land half a period off with the sign flipped), refined by a parabola.
+/// Searched first on sums of 4 samples, then sample by sample around the best.
 pub fn best_lag(model: &[f64], meas: &[f64], max_lag: i64) -> Option<(f64, f64)> {
-    let n = model.len().min(meas.len()) as i64;
-    let mm = meas.iter().sum::<f64>() / meas.len() as f64;
-    let corr = |l: i64| -> f64 {
-        let (a, b) = if l >= 0 { (0, l) } else { (-l, 0) };
-        let len = n - a.max(b);
-        (0..len.max(0))
-            .map(|i| model[(i + a) as usize] * (meas[(i + b) as usize] - mm))
+    let n = model.len().min(meas.len());
+    let mm = meas[..n].iter().sum::<f64>() / n as f64;
+    let centred: Vec<f64> = meas[..n].iter().map(|m| m - mm).collect();
+    let corr_of = |model: &[f64], meas: &[f64], l: i64| -> f64 {
+        let (a, b) = if l >= 0 { (0, l as usize) } else { ((-l) as usize, 0) };
+        let len = model.len().min(meas.len()).saturating_sub(a.max(b));
+        model[a..a + len]
+            .iter()
+            .zip(&meas[b..b + len])
+            .map(|(x, y)| x * y)
             .sum()
     };
-    // Coarse: every 2nd lag, then every lag around the best.
-    let mut best = (0i64, 0.0f64);
-    let mut l = -max_lag;
-    while l <= max_lag {
-        let c = corr(l);
-        if c.abs() > best.1.abs() {
-            best = (l, c);
-        }
-        l += 2;
-    }
-    for l in best.0 - 2..=best.0 + 2 {
-        let c = corr(l);
-        if c.abs() > best.1.abs() {
-            best = (l, c);
-        }
-    }
+    let corr = |l: i64| corr_of(model, &centred, l);
+    let largest = |range: std::ops::RangeInclusive<i64>, c: &dyn Fn(i64) -> f64| {
+        range.fold((0i64, 0.0f64), |best, l| {
+            let v = c(l);
+            if v.abs() > best.1.abs() {
+                (l, v)
+            } else {
+                best
+            }
+        })
+    };
+    const D: usize = 4;
+    let centre = if max_lag > 8 * D as i64 {
+        let (dm, dc) = (block_sums(&model[..n], D), block_sums(&centred, D));
+        let m = max_lag / D as i64;
+        largest(-m..=m, &|l| corr_of(&dm, &dc, l)).0 * D as i64
+    } else {
+        0
+    };
+    let w = if max_lag > 8 * D as i64 { 2 * D as i64 } else { max_lag };
+    let best = largest((centre - w).max(-max_lag)..=(centre + w).min(max_lag), &corr);
     if !best.1.is_finite() || best.1 == 0.0 {
         return None;
     }
@@ -542,8 +665,10 @@ pub fn best_lag(model: &[f64], meas: &[f64], max_lag: i64) -> Option<(f64, f64)>
 pub fn align(cmd: &[f64], meas: &[f64], ts: f64) -> Option<(Vec<f64>, f64, f64)> {
     use rustfft::num_complex::Complex64;
     use rustfft::FftPlanner;
-    let n = meas.len();
-    let acc: Vec<f64> = (0..cmd.len())
+    // On sums of blocks of samples at about 400 Hz (the band that moves an axis lies
+    // below 150 Hz): a few samples' precision, which the caller refines.
+    let dec = ((1.0 / ts / 400.0).floor() as usize).max(1);
+    let acc_full: Vec<f64> = (0..cmd.len())
         .map(|i| {
             if i == 0 || i + 1 >= cmd.len() {
                 0.0
@@ -552,10 +677,13 @@ pub fn align(cmd: &[f64], meas: &[f64], ts: f64) -> Option<(Vec<f64>, f64, f64)>
             }
         })
         .collect();
-    let mean_m = meas.iter().sum::<f64>() / n as f64;
+    let mean_m = meas.iter().sum::<f64>() / meas.len() as f64;
+    let meas_c: Vec<f64> = meas.iter().map(|m| m - mean_m).collect();
+    let (acc, mdec) = (block_sums(&acc_full, dec), block_sums(&meas_c, dec));
+    let n = mdec.len();
     let len = (n + acc.len()).next_power_of_two();
     let mut a: Vec<Complex64> = (0..len)
-        .map(|i| Complex64::new(if i < n { meas[i] - mean_m } else { 0.0 }, 0.0))
+        .map(|i| Complex64::new(if i < n { mdec[i] } else { 0.0 }, 0.0))
         .collect();
     let mut b: Vec<Complex64> = (0..len)
         .map(|i| Complex64::new(if i < acc.len() { acc[i] } else { 0.0 }, 0.0))
@@ -567,7 +695,7 @@ pub fn align(cmd: &[f64], meas: &[f64], ts: f64) -> Option<(Vec<f64>, f64, f64)>
         *x *= y.conj();
     }
     planner.plan_fft_inverse(len).process(&mut a);
-    // corr[L] = Σ meas[i + L]·acc[i]: the command starts L samples into the recording.
+    // corr[L] = Σ meas[i + L]·acc[i]: the command starts L blocks into the recording.
     let max_lag = n.saturating_sub(1);
     let min_lag = -(acc.len() as i64 - 1);
     let at = |l: i64| -> f64 {
@@ -596,8 +724,8 @@ pub fn align(cmd: &[f64], meas: &[f64], ts: f64) -> Option<(Vec<f64>, f64, f64)>
     } else {
         0.0
     };
-    let lag = (l as f64 + frac) * ts;
+    let lag_samples = (l as f64 + frac) * dec as f64;
     // The command at the measurement's sample times.
-    let out = shift(cmd, l as f64 + frac, n);
-    Some((out, lag, c0.signum()))
+    let out = shift(cmd, lag_samples, meas.len());
+    Some((out, lag_samples * ts, c0.signum()))
 }

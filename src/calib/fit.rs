@@ -265,6 +265,8 @@ fn project(meas: &[f64], r: &Responses) -> (Vector3<f64>, f64, Option<Cholesky<f
         return (Vector3::zeros(), f64::INFINITY, None);
     };
     let theta = ch.solve(&Vector3::new(sum, sfm, sm));
+    // Summed explicitly: eᵀe = mᵀm − θᵀXᵀm loses the digits that decide steps near the
+    // optimum when the fit explains nearly all of the variance.
     let mut rss = 0.0;
     for i in 0..n {
         let e = meas[i] - theta[0] * ru[i] - theta[1] * rf[i] - theta[2];
@@ -427,7 +429,8 @@ pub fn fit_axis(
     let mut base = vec![0.0; n];
     // Columns of the Jacobian: projected (for the steps) and with θ held (for the errors).
     let mut jac = [vec![0.0; n], vec![0.0; n], vec![0.0; n]];
-    let mut jtj_full = SMatrix::<f64, 6, 6>::identity();
+    let mut held = [vec![0.0; n], vec![0.0; n]];
+    let mut offset_col = vec![0.0; n];
     for _ in 0..60 {
         iterations += 1;
         for i in 0..n {
@@ -438,7 +441,6 @@ pub fn fit_axis(
             || eval(&cmd, qa, phi_sign, &mut sa),
             || eval(&cmd, qb, phi_sign, &mut sb),
         );
-        let mut held = [vec![0.0; n], vec![0.0; n]];
         for (k, (th, s)) in [(tha, &sa), (thb, &sb)].into_iter().enumerate() {
             for i in 0..n {
                 let m_held = theta[0] * s.u[i] + theta[1] * s.f[i] + theta[2];
@@ -459,15 +461,12 @@ pub fn fit_axis(
                     xtj += Vector3::new(r.u[i], r.f[i], 1.0) * jac[2][i];
                 }
                 let c = ch.solve(&xtj);
-                let full = jac[2].clone();
-                for i in 0..n {
-                    jac[2][i] = full[i] - (c[0] * r.u[i] + c[1] * r.f[i] + c[2]);
-                }
                 // Held column: the unprojected derivative.
-                jtj_full = normal_matrix(&held, Some(&full), &r);
+                offset_col.copy_from_slice(&jac[2]);
+                for i in 0..n {
+                    jac[2][i] -= c[0] * r.u[i] + c[1] * r.f[i] + c[2];
+                }
             }
-        } else {
-            jtj_full = normal_matrix(&held, None, &r);
         }
         let mut jtj = Matrix3::zeros();
         let mut jtr = Vector3::zeros();
@@ -491,6 +490,10 @@ pub fn fit_axis(
                 continue;
             };
             let dp = ch.solve(&jtr);
+            // Converged: the step's predicted decrease is below rounding of the sum.
+            if dp.dot(&jtr) < 1e-10 * rss {
+                break;
+            }
             let q = [p[0] + dp[0], clamp_zeta(p[1] + dp[1]), p[2] + dp[2]];
             let cmd_q = match retime {
                 Some(rt) if dp[2] != 0.0 => Some(rt(q[2])),
@@ -527,6 +530,8 @@ pub fn fit_axis(
             (theta, rss, chol) = eval(&cmd, p, phi_sign, &mut r);
         }
     }
+    // Standard errors from the last Jacobian (its point within a negligible step of p).
+    let jtj_full = normal_matrix(&held, (np == 3).then_some(&offset_col), &r);
     Ok(finish(d, p, theta, rss, iterations, np, &jtj_full))
 }
 
