@@ -215,26 +215,32 @@ pub struct KlipperRaw {
 /// point and digits. With at most 15 digits the value is an integer mantissa over a power
 /// of ten, both exact in f64, so one division rounds it correctly (Clinger's fast path);
 /// anything else (exponents, longer numbers, `nan`) goes to the standard parser.
-fn parse_number(s: &str) -> Option<f64> {
-    let b = s.as_bytes();
+fn parse_number(b: &[u8]) -> Option<f64> {
+    let slow = || {
+        std::str::from_utf8(b)
+            .ok()?
+            .parse::<f64>()
+            .ok()
+            .filter(|x| x.is_finite())
+    };
     let (neg, digits) = match b.first() {
         Some(b'-') => (true, &b[1..]),
         Some(b'+') => (false, &b[1..]),
         _ => (false, b),
     };
-    let (mut mantissa, mut count, mut frac, mut point) = (0u64, 0u32, 0i32, false);
+    let (mut mantissa, mut count, mut frac, mut point) = (0u64, 0u32, 0usize, false);
     for &c in digits {
         match c {
             b'0'..=b'9' => {
                 mantissa = mantissa * 10 + u64::from(c - b'0');
                 count += 1;
-                frac += i32::from(point);
+                frac += usize::from(point);
             }
             b'.' if !point => point = true,
-            _ => return s.parse::<f64>().ok().filter(|x| x.is_finite()),
+            _ => return slow(),
         }
         if count > 15 {
-            return s.parse::<f64>().ok().filter(|x| x.is_finite());
+            return slow();
         }
     }
     if count == 0 {
@@ -243,7 +249,7 @@ fn parse_number(s: &str) -> Option<f64> {
     const POW10: [f64; 16] = [
         1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11, 1e12, 1e13, 1e14, 1e15,
     ];
-    let v = mantissa as f64 / POW10[frac as usize];
+    let v = mantissa as f64 / POW10[frac];
     Some(if neg { -v } else { v })
 }
 
@@ -256,21 +262,21 @@ struct RawChunk {
     error: Option<(u64, u64, String)>,
 }
 
-fn parse_raw_chunk(text: &str) -> RawChunk {
+fn parse_raw_chunk(text: &[u8]) -> RawChunk {
     let mut c = RawChunk {
         t_s: Vec::with_capacity(text.len() / 48),
         acc: Vec::with_capacity(text.len() / 48),
         lines: 0,
         error: None,
     };
-    for line in text.split_terminator('\n') {
+    for line in text.split(|&b| b == b'\n') {
         c.lines += 1;
-        let l = line.trim();
-        if l.is_empty() || l.starts_with('#') {
+        let l = line.trim_ascii();
+        if l.is_empty() || l[0] == b'#' {
             continue;
         }
         let mut v = [0.0; 4];
-        let mut fields = l.split(',');
+        let mut fields = l.split(|&b| b == b',');
         for (k, slot) in v.iter_mut().enumerate() {
             let column = k as u64 + 1;
             let Some(f) = fields.next() else {
@@ -281,16 +287,27 @@ fn parse_raw_chunk(text: &str) -> RawChunk {
                 ));
                 return c;
             };
-            match parse_number(f.trim()) {
+            match parse_number(f.trim_ascii()) {
                 Some(x) => *slot = x,
                 None => {
-                    c.error = Some((c.lines, column, format!("not a number: {:?}", f.trim())));
+                    c.error = Some((
+                        c.lines,
+                        column,
+                        format!(
+                            "not a number: {:?}",
+                            String::from_utf8_lossy(f.trim_ascii())
+                        ),
+                    ));
                     return c;
                 }
             }
         }
         c.t_s.push(v[0]);
         c.acc.push([v[1], v[2], v[3]]);
+    }
+    // A final newline ends the last line; it does not start another.
+    if text.last() == Some(&b'\n') {
+        c.lines -= 1;
     }
     c
 }
@@ -300,7 +317,7 @@ fn parse_raw_chunk(text: &str) -> RawChunk {
 pub fn read_klipper_raw(path: &Path) -> Result<KlipperRaw, DataError> {
     use rayon::prelude::*;
     let file = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|source| RecordingError::Io {
+    let text = std::fs::read(path).map_err(|source| RecordingError::Io {
         file: file.clone(),
         source,
     })?;
@@ -311,7 +328,7 @@ pub fn read_klipper_raw(path: &Path) -> Result<KlipperRaw, DataError> {
         if want >= text.len() {
             break;
         }
-        match text[want..].find('\n') {
+        match text[want..].iter().position(|&b| b == b'\n') {
             Some(i) => cuts.push(want + i + 1),
             None => break,
         }
@@ -336,7 +353,11 @@ pub fn read_klipper_raw(path: &Path) -> Result<KlipperRaw, DataError> {
         }
         // Rows are counted to give the line of a time that does not increase.
         if let Some(k) = (0..c.t_s.len()).find(|&k| {
-            let prev = if k == 0 { t_s.last().copied() } else { Some(c.t_s[k - 1]) };
+            let prev = if k == 0 {
+                t_s.last().copied()
+            } else {
+                Some(c.t_s[k - 1])
+            };
             prev.is_some_and(|p| c.t_s[k] <= p)
         }) {
             return Err(RecordingError::At {
@@ -363,9 +384,12 @@ pub fn read_klipper_raw(path: &Path) -> Result<KlipperRaw, DataError> {
 
 /// The 1-based line of data row `row` (0-based): found by scanning once more, only on
 /// the error path.
-fn row_line(text: &str, row: usize) -> u64 {
+fn row_line(text: &[u8], row: usize) -> u64 {
     let mut seen = 0usize;
-    for (i, line) in text.split_terminator('\n').enumerate() {
+    for (i, line) in String::from_utf8_lossy(text)
+        .split_terminator('\n')
+        .enumerate()
+    {
         let l = line.trim();
         if l.is_empty() || l.starts_with('#') {
             continue;
@@ -398,24 +422,41 @@ pub fn klipper_projection(
     raw: &KlipperRaw,
 ) -> Result<(Vec<f64>, ClockInfo, Orientation), DataError> {
     let (t0, ts, n, jitter) = clock(&raw.t_s);
-    let ch: Vec<Vec<f64>> = (0..3)
-        .map(|k| {
-            let v: Vec<f64> = raw.acc.iter().map(|a| a[k]).collect();
-            resample(&raw.t_s, &v, t0, ts, n)
-        })
-        .collect();
+    // The three channels resampled onto the uniform clock in one walk (as `resample`).
+    let (t, a) = (&raw.t_s, &raw.acc);
+    let mut ch = [
+        Vec::with_capacity(n),
+        Vec::with_capacity(n),
+        Vec::with_capacity(n),
+    ];
+    let mut j = 0;
+    for k in 0..n {
+        let tk = t0 + k as f64 * ts;
+        while j + 2 < t.len() && t[j + 1] < tk {
+            j += 1;
+        }
+        let f = ((tk - t[j]) / (t[j + 1] - t[j])).clamp(0.0, 1.0);
+        for (c, out) in ch.iter_mut().enumerate() {
+            out.push(a[j][c] + (a[j + 1][c] - a[j][c]) * f);
+        }
+    }
     for (k, c) in ch.iter().enumerate() {
         check_clipping(&format!("accel_{}", ["x", "y", "z"][k]), c)?;
     }
     let mean = Vector3::from_fn(|k, _| ch[k].iter().sum::<f64>() / n as f64);
     let g = mean.norm();
     let gdir = if g > 0.0 { mean / g } else { Vector3::z() };
-    let mut cov = Matrix3::zeros();
+    let (mut sxx, mut sxy, mut sxz, mut syy, mut syz, mut szz) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
     for i in 0..n {
-        let d = Vector3::new(ch[0][i] - mean[0], ch[1][i] - mean[1], ch[2][i] - mean[2]);
-        cov += d * d.transpose();
+        let (x, y, z) = (ch[0][i] - mean[0], ch[1][i] - mean[1], ch[2][i] - mean[2]);
+        sxx += x * x;
+        sxy += x * y;
+        sxz += x * z;
+        syy += y * y;
+        syz += y * z;
+        szz += z * z;
     }
-    cov /= n as f64;
+    let cov = Matrix3::new(sxx, sxy, sxz, sxy, syy, syz, sxz, syz, szz) / n as f64;
     let p = Matrix3::identity() - gdir * gdir.transpose();
     let eig = (p * cov * p).symmetric_eigen();
     let (imax, _) = eig
@@ -610,7 +651,11 @@ pub fn best_lag(model: &[f64], meas: &[f64], max_lag: i64) -> Option<(f64, f64)>
     let mm = meas[..n].iter().sum::<f64>() / n as f64;
     let centred: Vec<f64> = meas[..n].iter().map(|m| m - mm).collect();
     let corr_of = |model: &[f64], meas: &[f64], l: i64| -> f64 {
-        let (a, b) = if l >= 0 { (0, l as usize) } else { ((-l) as usize, 0) };
+        let (a, b) = if l >= 0 {
+            (0, l as usize)
+        } else {
+            ((-l) as usize, 0)
+        };
         let len = model.len().min(meas.len()).saturating_sub(a.max(b));
         model[a..a + len]
             .iter()
@@ -637,8 +682,15 @@ pub fn best_lag(model: &[f64], meas: &[f64], max_lag: i64) -> Option<(f64, f64)>
     } else {
         0
     };
-    let w = if max_lag > 8 * D as i64 { 2 * D as i64 } else { max_lag };
-    let best = largest((centre - w).max(-max_lag)..=(centre + w).min(max_lag), &corr);
+    let w = if max_lag > 8 * D as i64 {
+        2 * D as i64
+    } else {
+        max_lag
+    };
+    let best = largest(
+        (centre - w).max(-max_lag)..=(centre + w).min(max_lag),
+        &corr,
+    );
     if !best.1.is_finite() || best.1 == 0.0 {
         return None;
     }
@@ -728,4 +780,57 @@ pub fn align(cmd: &[f64], meas: &[f64], ts: f64) -> Option<(Vec<f64>, f64, f64)>
     // The command at the measurement's sample times.
     let out = shift(cmd, lag_samples, meas.len());
     Some((out, lag_samples * ts, c0.signum()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_decimal_parse_matches_the_standard_parser() {
+        let mut x = 0.123_456_789f64;
+        for k in 0..20_000 {
+            x = (x * 7919.0 + 0.4071) % 20_000.0 - 10_000.0;
+            for text in [format!("{x:.6}"), format!("{x:.3}"), format!("{}", k)] {
+                let want: f64 = text.parse().unwrap();
+                assert_eq!(parse_number(text.as_bytes()), Some(want), "{text}");
+            }
+        }
+        for text in ["1e3", "-2.5E-2", "12345678901234567.5", "+4.25", "0.000001"] {
+            assert_eq!(parse_number(text.as_bytes()), text.parse().ok(), "{text}");
+        }
+        for text in ["", "-", ".", "1.2.3", "abc", "nan", "inf", "1,5"] {
+            assert_eq!(parse_number(text.as_bytes()), None, "{text}");
+        }
+    }
+
+    #[test]
+    fn raw_file_errors_name_the_line_across_chunks() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("raw_data_x_t.csv");
+        let mut text = String::from("#time,accel_x,accel_y,accel_z\n");
+        // Over 2 MB: three chunks; the bad rows sit in the last one.
+        let rows = 60_000;
+        for k in 0..rows {
+            text += &format!(
+                "{:.6},{:.6},{:.6},{:.6}\n",
+                10.0 + k as f64 / 3200.0,
+                1.0,
+                2.0,
+                9800.0
+            );
+        }
+        let bad_line = rows + 2;
+        std::fs::write(&path, format!("{text}12.0,1.0,x,3.0\n")).unwrap();
+        let e = read_klipper_raw(&path).unwrap_err().to_string();
+        assert!(e.contains(&format!(":{bad_line}:3:")), "{e}");
+        std::fs::write(&path, format!("{text}10.5,1.0,2.0,3.0\n")).unwrap();
+        let e = read_klipper_raw(&path).unwrap_err().to_string();
+        assert!(
+            e.contains(&format!(":{bad_line}:1:")) && e.contains("does not increase"),
+            "{e}"
+        );
+        std::fs::write(&path, &text).unwrap();
+        assert_eq!(read_klipper_raw(&path).unwrap().t_s.len(), rows);
+    }
 }

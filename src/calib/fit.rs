@@ -149,6 +149,7 @@ fn responses(
     // Velocity change over one interval per unit friction force (per unit mass).
     let b_unit = a1 * inv_k;
     let b = phi_s * b_unit;
+    let inv_b = if b != 0.0 { 1.0 / b } else { 0.0 };
     // At rest in equilibrium with the first command (CONTRACTS §1).
     let (mut y, mut v) = (u[0], 0.0f64);
     let (mut yf, mut vf) = (0.0f64, 0.0f64);
@@ -174,27 +175,23 @@ fn responses(
         let w_int = if phi_s > 0.0 {
             let v_tot = v + phi_s * vf;
             let v_free = v1 + phi_s * (p10 * yf + p11 * vf);
-            let s0 = sign(v_tot);
-            let stick = (-v_free / b).clamp(-1.0, 1.0);
-            if s0 != 0.0 {
-                if sign(v_free - b * s0) == s0 {
-                    -s0
-                } else {
-                    stick
-                }
-            } else if (v_free / b).abs() <= 1.0 {
-                stick
+            // Slipping on, the common case, decided by branches the processor predicts
+            // (as selects they would lengthen the recursion's critical path).
+            if v_tot > SIGN_EPS && v_free - b > SIGN_EPS {
+                -1.0
+            } else if v_tot < -SIGN_EPS && v_free + b < -SIGN_EPS {
+                1.0
             } else {
-                -sign(v_free)
+                friction_at_rest(v_tot, v_free, b, inv_b)
             }
         } else {
             // First steps: the linear response's velocity, the reversal interpolated.
-            let (w0, w1) = (-sign(v), -sign(v1));
-            if w1 != w0 && v != v1 {
-                let theta = (v / (v - v1)).clamp(0.0, 1.0);
-                theta * w0 + (1.0 - theta) * w1
+            if v > SIGN_EPS && v1 > SIGN_EPS {
+                -1.0
+            } else if v < -SIGN_EPS && v1 < -SIGN_EPS {
+                1.0
             } else {
-                w0
+                linear_reversal(v, v1)
             }
         };
         // The force at the sample instant: the mean of its left and right limits.
@@ -224,18 +221,102 @@ fn responses(
                 p00 * yf + (p01 * vf + a0 * cf),
                 p10 * yf + (p11 * vf + a1 * cf),
             );
-            // States decaying at rest would become subnormal (100× slower arithmetic).
-            let flush = |x: f64| if x.abs() < 1e-150 { 0.0 } else { x };
-            (y, v, yf, vf) = (y1, flush(v1), flush(yf1), flush(vf1));
+            (y, v, yf, vf) = (y1, v1, yf1, vf1);
+            // States decaying at rest would become subnormal (100× slower arithmetic);
+            // they take thousands of samples to get there from 1e-150.
+            if i % 64 == 0 {
+                let flush = |x: f64| if x.abs() < 1e-150 { 0.0 } else { x };
+                (v, yf, vf) = (flush(v), flush(yf), flush(vf));
+            }
         }
         w_prev = w_int;
     }
 }
 
+/// The channel's response to the command alone (no friction): what the Jacobian's
+/// finite differences need, a quarter of [`responses`]' work.
+fn linear_response(d: &AxisData, cmd_mm: &[f64], omega: f64, zeta: f64, out: &mut Vec<f64>) {
+    let model = AxisModel {
+        mass_kg: 1.0,
+        damping_kg_s: 2.0 * zeta * omega,
+        stiffness_kg_s2: omega * omega,
+    };
+    let disc = DiscreteAxis::from_model(&model, d.ts_s);
+    let (ph, g0, g1) = (disc.phi(), disc.gamma0(), disc.gamma1());
+    let (p00, p01, p10, p11) = (ph[(0, 0)], ph[(0, 1)], ph[(1, 0)], ph[(1, 1)]);
+    let (a0, a1, b0, b1) = (g0[0], g0[1], g1[0], g1[1]);
+    let (c, k) = (model.damping_kg_s, model.stiffness_kg_s2);
+    let u = cmd_mm;
+    let n = u.len();
+    let inv_ts = 1.0 / d.ts_s;
+    out.clear();
+    out.resize(n, 0.0);
+    let out = &mut out[..n];
+    let (mut y, mut v) = (u[0], 0.0f64);
+    let acc = d.channel == Channel::Acc;
+    for i in 0..n {
+        out[i] = if acc {
+            let ud = if i == 0 {
+                0.0
+            } else if i + 1 == n {
+                0.5 * (u[i] - u[i - 1]) * inv_ts
+            } else {
+                0.5 * (u[i + 1] - u[i - 1]) * inv_ts
+            };
+            (k * u[i] + c * ud) - (c * v + k * y)
+        } else {
+            y
+        };
+        if i + 1 < n {
+            let slope = (u[i + 1] - u[i]) * inv_ts;
+            let (in_y, in_v) = (a0 * u[i] + b0 * slope, a1 * u[i] + b1 * slope);
+            (y, v) = (p00 * y + p01 * v + in_y, p10 * y + p11 * v + in_v);
+        }
+    }
+}
+
+/// Velocities within this of zero (mm/s) count as rest.
+const SIGN_EPS: f64 = 1e-9;
+
+/// The friction force over an interval where the axis reverses or rests (see
+/// [`responses`]): what brings it to rest at the interval's end if friction can supply it
+/// (sticking), else full friction against the motion (slipping).
+#[cold]
+#[inline(never)]
+fn friction_at_rest(v_tot: f64, v_free: f64, b: f64, inv_b: f64) -> f64 {
+    let s0 = sign(v_tot);
+    let stick = -v_free * inv_b;
+    if s0 != 0.0 {
+        if sign(v_free - b * s0) == s0 {
+            -s0
+        } else {
+            stick.clamp(-1.0, 1.0)
+        }
+    } else if stick.abs() <= 1.0 {
+        stick
+    } else {
+        -sign(v_free)
+    }
+}
+
+/// The unit friction force over an interval where the linear response's velocity changes
+/// sign (or rests): the reversal interpolated.
+#[cold]
+#[inline(never)]
+fn linear_reversal(v: f64, v1: f64) -> f64 {
+    let (w0, w1) = (-sign(v), -sign(v1));
+    if w1 != w0 && v != v1 {
+        let theta = (v / (v - v1)).clamp(0.0, 1.0);
+        theta * w0 + (1.0 - theta) * w1
+    } else {
+        w0
+    }
+}
+
 fn sign(v: f64) -> f64 {
-    if v > 1e-9 {
+    if v > SIGN_EPS {
         1.0
-    } else if v < -1e-9 {
+    } else if v < -SIGN_EPS {
         -1.0
     } else {
         0.0
@@ -244,9 +325,9 @@ fn sign(v: f64) -> f64 {
 
 /// The projected fit at (ω, ζ): linear parameters (g, g·φ, b), the residual sum of
 /// squares, and the Cholesky factor of the regressors' normal matrix.
-fn project(meas: &[f64], r: &Responses) -> (Vector3<f64>, f64, Option<Cholesky<f64, U3>>) {
+fn project(meas: &[f64], ru: &[f64], rf: &[f64]) -> (Vector3<f64>, f64, Option<Cholesky<f64, U3>>) {
     let n = meas.len();
-    let (ru, rf) = (&r.u[..n], &r.f[..n]);
+    let (ru, rf) = (&ru[..n], &rf[..n]);
     let (mut suu, mut suf, mut sff, mut su, mut sf) = (0.0, 0.0, 0.0, 0.0, 0.0);
     let (mut sum, mut sfm, mut sm) = (0.0, 0.0, 0.0);
     for i in 0..n {
@@ -405,7 +486,7 @@ pub fn fit_axis(
     let clamp_zeta = |z: f64| z.clamp(1e-4, 0.95);
     let eval = |cmd: &[f64], p: [f64; 3], phi_sign: f64, r: &mut Responses| {
         responses(d, cmd, p[0].exp(), clamp_zeta(p[1]), phi_sign, r);
-        project(&d.meas, r)
+        project(&d.meas, &r.u, &r.f)
     };
     let friction_of = |th: &Vector3<f64>| {
         if th[0] != 0.0 {
@@ -426,58 +507,92 @@ pub fn fit_axis(
     let mut lambda = 1e-3;
     let mut iterations = 0;
     let h = 1e-4;
-    let mut base = vec![0.0; n];
-    // Columns of the Jacobian: projected (for the steps) and with θ held (for the errors).
-    let mut jac = [vec![0.0; n], vec![0.0; n], vec![0.0; n]];
+    // Columns of the Jacobian with θ held (for the standard errors).
     let mut held = [vec![0.0; n], vec![0.0; n]];
     let mut offset_col = vec![0.0; n];
     for _ in 0..60 {
         iterations += 1;
-        for i in 0..n {
-            base[i] = theta[0] * r.u[i] + theta[1] * r.f[i] + theta[2];
-        }
         let (qa, qb) = ([p[0] + h, p[1], p[2]], [p[0], p[1] + h, p[2]]);
-        let ((tha, _, _), (thb, _, _)) = rayon::join(
-            || eval(&cmd, qa, phi_sign, &mut sa),
-            || eval(&cmd, qb, phi_sign, &mut sb),
-        );
-        for (k, (th, s)) in [(tha, &sa), (thb, &sb)].into_iter().enumerate() {
-            for i in 0..n {
-                let m_held = theta[0] * s.u[i] + theta[1] * s.f[i] + theta[2];
-                jac[k][i] = (th[0] * s.u[i] + th[1] * s.f[i] + th[2] - base[i]) / h;
-                held[k][i] = (m_held - base[i]) / h;
-            }
-        }
-        if np == 3 {
-            // ∂model/∂offset = −d(model)/dt, then the regressors projected out.
-            let inv2 = 0.5 / d.ts_s;
-            for i in 0..n {
-                let (lo, hi) = (i.saturating_sub(1), (i + 1).min(n - 1));
-                jac[2][i] = -(base[hi] - base[lo]) * inv2 * 2.0 / (hi - lo) as f64;
-            }
-            if let Some(ch) = &chol {
-                let mut xtj = Vector3::zeros();
-                for i in 0..n {
-                    xtj += Vector3::new(r.u[i], r.f[i], 1.0) * jac[2][i];
-                }
-                let c = ch.solve(&xtj);
-                // Held column: the unprojected derivative.
-                offset_col.copy_from_slice(&jac[2]);
-                for i in 0..n {
-                    jac[2][i] -= c[0] * r.u[i] + c[1] * r.f[i] + c[2];
-                }
-            }
-        }
-        let mut jtj = Matrix3::zeros();
-        let mut jtr = Vector3::zeros();
+        // The friction response's own change is left out of these differences (it is
+        // the friction's share of the signal, a few per cent, times the relative change):
+        // the steps stay Gauss–Newton steps to that accuracy, at a quarter of the work.
+        let fd = |q: [f64; 3], out: &mut Vec<f64>| {
+            linear_response(d, &cmd, q[0].exp(), clamp_zeta(q[1]), out);
+            project(&d.meas, out, &r.f).0
+        };
+        let (tha, thb) = rayon::join(|| fd(qa, &mut sa.u), || fd(qb, &mut sb.u));
+        // One pass: the model, the Jacobian's columns and their normal equations. The
+        // offset's column j = −d(model)/dt enters projected, P⊥j = j − X·c with
+        // c = (XᵀX)⁻¹Xᵀj, X the regressors (u, f, 1): its products follow from j's own and
+        // from Xᵀj, Xᵀ(columns), Xᵀe, accumulated alongside.
+        let model = |i: usize| theta[0] * r.u[i] + theta[1] * r.f[i] + theta[2];
+        let inv_2ts = 0.5 / d.ts_s;
+        // Scalar sums (the compiler keeps them in registers): JᵀJ's upper triangle, Jᵀe,
+        // and Xᵀj for the three columns (Xᵀe is zero at the projection's solution).
+        let mut acc = [0.0f64; 18];
+        let (mut m_prev, mut m_here) = (model(0), model(0));
         for i in 0..n {
-            let g = Vector3::new(jac[0][i], jac[1][i], if np == 3 { jac[2][i] } else { 0.0 });
-            let e = d.meas[i] - base[i];
-            jtj += g * g.transpose();
-            jtr += g * e;
+            let m_next = if i + 1 < n { model(i + 1) } else { m_here };
+            let (u_i, f_i) = (r.u[i], r.f[i]);
+            let ja = (tha[0] * sa.u[i] + tha[1] * f_i + tha[2] - m_here) / h;
+            let jb = (thb[0] * sb.u[i] + thb[1] * f_i + thb[2] - m_here) / h;
+            held[0][i] = theta[0] * (sa.u[i] - u_i) / h;
+            held[1][i] = theta[0] * (sb.u[i] - u_i) / h;
+            let slope = if i == 0 || i + 1 == n { 2.0 } else { 1.0 };
+            let jo = -(m_next - m_prev) * inv_2ts * slope;
+            offset_col[i] = jo;
+            let e = d.meas[i] - m_here;
+            acc[0] += ja * ja;
+            acc[1] += ja * jb;
+            acc[2] += ja * jo;
+            acc[3] += jb * jb;
+            acc[4] += jb * jo;
+            acc[5] += jo * jo;
+            acc[6] += ja * e;
+            acc[7] += jb * e;
+            acc[8] += jo * e;
+            acc[9] += u_i * ja;
+            acc[10] += f_i * ja;
+            acc[11] += ja;
+            acc[12] += u_i * jb;
+            acc[13] += f_i * jb;
+            acc[14] += jb;
+            acc[15] += u_i * jo;
+            acc[16] += f_i * jo;
+            acc[17] += jo;
+            (m_prev, m_here) = (m_here, m_next);
         }
-        if np == 2 {
+        let mut jtj = Matrix3::new(
+            acc[0], acc[1], acc[2], acc[1], acc[3], acc[4], acc[2], acc[4], acc[5],
+        );
+        let mut jtr = Vector3::new(acc[6], acc[7], acc[8]);
+        let xtj = [
+            Vector3::new(acc[9], acc[10], acc[11]),
+            Vector3::new(acc[12], acc[13], acc[14]),
+            Vector3::new(acc[15], acc[16], acc[17]),
+        ];
+        if np == 3 {
+            match &chol {
+                Some(ch) => {
+                    let c = ch.solve(&xtj[2]);
+                    jtj[(0, 2)] -= xtj[0].dot(&c);
+                    jtj[(1, 2)] -= xtj[1].dot(&c);
+                    jtj[(2, 2)] -= xtj[2].dot(&c);
+                    jtj[(2, 0)] = jtj[(0, 2)];
+                    jtj[(2, 1)] = jtj[(1, 2)];
+                }
+                None => {
+                    jtj[(2, 2)] = 1.0;
+                    jtr[2] = 0.0;
+                }
+            }
+        } else {
+            for k in 0..2 {
+                jtj[(2, k)] = 0.0;
+                jtj[(k, 2)] = 0.0;
+            }
             jtj[(2, 2)] = 1.0;
+            jtr[2] = 0.0;
         }
         let mut step = None;
         for _ in 0..12 {
@@ -490,8 +605,9 @@ pub fn fit_axis(
                 continue;
             };
             let dp = ch.solve(&jtr);
-            // Converged: the step's predicted decrease is below rounding of the sum.
-            if dp.dot(&jtr) < 1e-10 * rss {
+            // Converged: the step's predicted decrease is a negligible part of the sum
+            // (parameters within a few hundredths of their standard errors).
+            if dp.dot(&jtr) < 1e-8 * rss {
                 break;
             }
             let q = [p[0] + dp[0], clamp_zeta(p[1] + dp[1]), p[2] + dp[2]];
@@ -537,7 +653,11 @@ pub fn fit_axis(
 
 /// Σ gᵀg over the samples, g = (∂/∂ln ω, ∂/∂ζ, ∂/∂offset, u-response, friction
 /// response, 1), θ held; without an offset its row and column are the identity's.
-fn normal_matrix(held: &[Vec<f64>; 2], offset: Option<&Vec<f64>>, r: &Responses) -> SMatrix<f64, 6, 6> {
+fn normal_matrix(
+    held: &[Vec<f64>; 2],
+    offset: Option<&Vec<f64>>,
+    r: &Responses,
+) -> SMatrix<f64, 6, 6> {
     let n = held[0].len();
     let mut m = SMatrix::<f64, 6, 6>::zeros();
     for i in 0..n {
@@ -625,7 +745,14 @@ pub fn residual(d: &AxisData, fit: &AxisFit) -> Vec<f64> {
 /// The linear model's response (channel units, unit gain, no friction) at f_n, ζ.
 pub fn model_response(d: &AxisData, f_hz: f64, zeta: f64) -> Vec<f64> {
     let mut r = Responses::default();
-    responses(d, &d.cmd_mm, std::f64::consts::TAU * f_hz, zeta, 0.0, &mut r);
+    responses(
+        d,
+        &d.cmd_mm,
+        std::f64::consts::TAU * f_hz,
+        zeta,
+        0.0,
+        &mut r,
+    );
     r.u
 }
 
@@ -703,26 +830,5 @@ mod tests {
         );
         assert!((fit.sensor_bias - 25.0).abs() < 2.0, "{fit:?}");
         assert!(fit.variance_accounted_pct > 99.0, "{fit:?}");
-    }
-}
-#[cfg(test)]
-mod timing_tmp {
-    use super::*;
-    #[test]
-    #[ignore]
-    fn time_responses() {
-        let n = 192_000;
-        let ts = 1.0 / 3200.0;
-        let cmd: Vec<f64> = (0..n).map(|i| (i as f64 * ts * 40.0).sin() * 0.01).collect();
-        let d = AxisData { ts_s: ts, t0_s: 0.0, cmd_mm: cmd.clone(), meas: cmd, channel: Channel::Acc };
-        let mut r = Responses::default();
-        for phi in [0.0, 100.0] {
-            let t = std::time::Instant::now();
-            for _ in 0..20 { responses(&d, &d.cmd_mm, 300.0, 0.07, phi, &mut r); }
-            let t1 = t.elapsed() / 20;
-            let t = std::time::Instant::now();
-            for _ in 0..20 { std::hint::black_box(project(&d.meas, &r)); }
-            eprintln!("phi {phi}: responses {:?} project {:?}", t1, t.elapsed() / 20);
-        }
     }
 }

@@ -210,7 +210,12 @@ pub fn fit_recording(
                     )
                 }
             };
-            let (cmd, lag, sign) = data::align(&cmd_own, &meas, ts).ok_or_else(|| {
+            // Klipper's PSD (the sign of the signal does not change it) beside the alignment.
+            let (aligned, psd) = rayon::join(
+                || data::align(&cmd_own, &meas, ts),
+                || spectrum::klipper_psd(&meas, 1.0 / ts),
+            );
+            let (cmd, lag, sign) = aligned.ok_or_else(|| {
                 RunError::Unidentifiable(
                     "the command and the recording do not correlate: no motion in the recording?"
                         .into(),
@@ -246,7 +251,6 @@ pub fn fit_recording(
             // measurement with the model's response instead, the mode taken from Klipper's
             // PSD peak and its half-power width.
             let mut lag = lag;
-            let psd = spectrum::klipper_psd(&d.meas, 1.0 / ts);
             if let Some((fk, _, ik)) = spectrum::peak(&psd.0, &psd.1, 5.0, 200.0) {
                 let zk = spectrum::half_power_damping(&psd.0, &psd.1, ik)
                     .unwrap_or(0.05)
