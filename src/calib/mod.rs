@@ -6,6 +6,7 @@
 //! command and measured channel on one uniform clock → initial guess from the measured
 //! frequency response (H1, Welch) → time-domain output-error fit ([`fit`]) → report.
 
+pub mod autotune;
 pub mod data;
 pub mod fit;
 pub mod gen;

@@ -84,6 +84,9 @@ pub struct AxisReport {
     pub klipper_psd_peak_hz: Option<f64>,
     /// The usual damping estimate from that PSD's half-power bandwidth.
     pub half_power_damping_ratio: Option<f64>,
+    /// The input shaper Klipper's auto-tuning (`SHAPER_CALIBRATE`) picks from that PSD,
+    /// and each shaper at its best frequency.
+    pub klipper_shaper: Option<super::autotune::Autotune>,
     /// Band the command excited (Hz).
     pub excited_band_hz: [f64; 2],
     /// Clock of the recording and the command's offset on it.
@@ -456,6 +459,7 @@ fn identify(
     };
     let kpeak = spectrum::peak(&kf, &kp, 5.0, 200.0);
     let half = kpeak.and_then(|(_, _, i)| spectrum::half_power_damping(&kf, &kp, i));
+    let klipper_shaper = super::autotune::klipper_pick(&kf, &kp);
     let psd = kf
         .iter()
         .zip(&kp)
@@ -503,6 +507,7 @@ fn identify(
         fit,
         klipper_psd_peak_hz: kpeak.map(|p| p.0),
         half_power_damping_ratio: half,
+        klipper_shaper,
         excited_band_hz: [lo, hi],
         clock,
         orientation: prep.orientation,

@@ -142,10 +142,40 @@ fn axis_section(a: &AxisReport) -> String {
             _ => "no peak".into(),
         },
     ));
+    if let Some(t) = &a.klipper_shaper {
+        let r = &t.recommended;
+        let others: Vec<String> = t
+            .shapers
+            .iter()
+            .map(|s| {
+                format!(
+                    "{} {:.1} Hz ({:.1} %, {:.3} mm)",
+                    s.shaper, s.frequency_hz, s.vibrations_pct, s.smoothing_mm
+                )
+            })
+            .collect();
+        h.push_str(&row(
+            "Klipper's shaper pick",
+            format!(
+                "<b>{} at {:.1} Hz</b> (vibrations {:.1} %, smoothing {:.3} mm, max_accel ≤ {:.0} mm/s²); each shaper at its best: {}",
+                r.shaper,
+                r.frequency_hz,
+                r.vibrations_pct,
+                r.smoothing_mm,
+                (r.max_accel_mm_s2 / 100.0).round() * 100.0,
+                esc(&others.join(", "))
+            ),
+        ));
+    }
+    let offset_se = if a.clock.offset_se_s > 0.0 {
+        format!(" ± {:.1} µs", a.clock.offset_se_s * 1e6)
+    } else {
+        String::new()
+    };
     h.push_str(&row(
         "clock",
         format!(
-            "starts at {:.6} s, {:.1} Hz, jitter {:.1} µs RMS; command t = 0 at {:.6} s",
+            "starts at {:.6} s, {:.1} Hz, jitter {:.1} µs RMS; command t = 0 at {:.6} s{offset_se}",
             a.clock.t_start_s,
             a.clock.sample_rate_hz,
             a.clock.jitter_rms_s * 1e6,
