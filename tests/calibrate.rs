@@ -384,3 +384,109 @@ fn klipper_files_across_the_band_beat_klippers_psd_peak() {
         );
     }
 }
+
+/// A §4 recording's `t`, `acc_x`, `acc_y` columns.
+fn read_acc(path: &Path) -> (Vec<f64>, Vec<[f64; 2]>) {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines().filter(|l| !l.starts_with('#'));
+    let head: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |n: &str| head.iter().position(|h| *h == n).unwrap();
+    let (it, ix, iy) = (col("t"), col("acc_x"), col("acc_y"));
+    let mut t = Vec::new();
+    let mut a = Vec::new();
+    for l in lines {
+        let c: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
+        t.push(c[it]);
+        a.push([c[ix], c[iy]]);
+    }
+    (t, a)
+}
+
+/// A Klipper log of a print (`ACCELEROMETER_MEASURE` while printing): the printed G-code's
+/// motion through a plant, read by a rotated sensor on its side with gravity, counts,
+/// jitter, on a host clock 700 s in, the print starting 2.3 s after the log.
+/// Returns the log and the host time of the print's start.
+fn print_log(dir: &Path, gcode: &Path, base_path: &Path, plant_path: &Path) -> (PathBuf, f64) {
+    let rec = dir.join("print.csv");
+    bin()
+        .arg("simulate")
+        .arg(gcode)
+        .arg("--out")
+        .arg(&rec)
+        .arg("--profile")
+        .arg(base_path)
+        .arg("--plant")
+        .arg(plant_path)
+        .args([
+            "--channels",
+            "acc",
+            "--sample-rate",
+            "3200",
+            "--acceleration-noise",
+            "0",
+        ])
+        .assert()
+        .success();
+    let (t, mut acc) = read_acc(&rec);
+    let ts = (t[t.len() - 1] - t[0]) / (t.len() - 1) as f64;
+    // The log starts 2.3 s before the print and ends 1 s after it.
+    let pad = (2.3 / ts) as usize;
+    let mut xy = vec![[0.0; 2]; pad];
+    xy.append(&mut acc);
+    xy.extend(std::iter::repeat_n([0.0; 2], (1.0 / ts) as usize));
+    let rms = (xy.iter().map(|a| a[0] * a[0] + a[1] * a[1]).sum::<f64>() / xy.len() as f64).sqrt();
+    let path = dir.join("adxl345-print.csv");
+    std::fs::write(
+        &path,
+        hfbf_gcode::calib::synth::sensor_text(700.0, ts, &xy, 0.02 * rms, 3),
+    )
+    .unwrap();
+    (path, 700.0 + pad as f64 * ts)
+}
+
+#[test]
+fn klipper_log_of_a_print_with_its_gcode() {
+    let dir = tempfile::tempdir().unwrap();
+    let (base_path, base_v) = base(dir.path());
+    let plant_path = plant(dir.path(), &base_v, [(45.0, 0.06, 0.0), (70.0, 0.05, 0.0)]);
+    let gcode = root().join("gcode-samples/vase-spiral.gcode");
+    let (log, start_s) = print_log(dir.path(), &gcode, &base_path, &plant_path);
+    let report = dir.path().join("fit.json");
+    bin()
+        .args(["calibrate", "fit", "-q", "--recording"])
+        .arg(&log)
+        .arg("--gcode")
+        .arg(&gcode)
+        .arg("--profile")
+        .arg(&base_path)
+        .arg("-o")
+        .arg(dir.path().join("fitted.json"))
+        .arg(format!("--json={}", report.display()))
+        .assert()
+        .success();
+    let r: Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    // The sensor: rotated 35° about the vertical, on its side (synth::sensor_text).
+    let (c, s) = (35f64.to_radians().cos(), 35f64.to_radians().sin());
+    let truth = [[c, 0.0, s], [-s, 0.0, c]];
+    for (i, (a, f_n, zeta)) in [("x", 45.0, 0.06), ("y", 70.0, 0.05)]
+        .into_iter()
+        .enumerate()
+    {
+        let x = &r["axes"][a];
+        let dir: Vec<f64> = (0..3)
+            .map(|k| x["orientation"]["axis_dir"][k].as_f64().unwrap())
+            .collect();
+        let cos: f64 = (0..3).map(|k| dir[k] * truth[i][k]).sum();
+        assert!(cos > 1f64.to_radians().cos(), "{a}: axis {dir:?}");
+        let f = x["frequency_hz"].as_f64().unwrap();
+        let z = x["damping_ratio"].as_f64().unwrap();
+        assert!((f / f_n - 1.0).abs() <= 0.01, "{a}: f {f} vs {f_n}");
+        assert!((z / zeta - 1.0).abs() <= 0.10, "{a}: ζ {z} vs {zeta}");
+    }
+    // The command starts 2.3 s into the log, on the host clock 700 s in.
+    let offset = r["axes"]["x"]["clock"]["offset_s"].as_f64().unwrap();
+    assert!(
+        (offset - start_s).abs() < 5e-5,
+        "offset {offset} vs {start_s}"
+    );
+}

@@ -416,13 +416,10 @@ pub struct Orientation {
     pub axis_variance_pct: f64,
 }
 
-/// Uniform resampling of a raw file and its projection on the direction that moved most
-/// (the tested axis), perpendicular to gravity.
-pub fn klipper_projection(
-    raw: &KlipperRaw,
-) -> Result<(Vec<f64>, ClockInfo, Orientation), DataError> {
+/// The three sensor channels of a raw file resampled onto its uniform clock (one walk,
+/// as `resample`), checked for clipping.
+fn uniform_channels(raw: &KlipperRaw) -> Result<([Vec<f64>; 3], ClockInfo), DataError> {
     let (t0, ts, n, jitter) = clock(&raw.t_s);
-    // The three channels resampled onto the uniform clock in one walk (as `resample`).
     let (t, a) = (&raw.t_s, &raw.acc);
     let mut ch = [
         Vec::with_capacity(n),
@@ -443,6 +440,25 @@ pub fn klipper_projection(
     for (k, c) in ch.iter().enumerate() {
         check_clipping(&format!("accel_{}", ["x", "y", "z"][k]), c)?;
     }
+    Ok((
+        ch,
+        ClockInfo {
+            t_start_s: t0,
+            sample_rate_hz: 1.0 / ts,
+            jitter_rms_s: jitter,
+            offset_s: 0.0,
+            offset_se_s: 0.0,
+        },
+    ))
+}
+
+/// Uniform resampling of a raw file and its projection on the direction that moved most
+/// (the tested axis), perpendicular to gravity.
+pub fn klipper_projection(
+    raw: &KlipperRaw,
+) -> Result<(Vec<f64>, ClockInfo, Orientation), DataError> {
+    let (ch, info) = uniform_channels(raw)?;
+    let n = ch[0].len();
     let mean = Vector3::from_fn(|k, _| ch[k].iter().sum::<f64>() / n as f64);
     let g = mean.norm();
     let gdir = if g > 0.0 { mean / g } else { Vector3::z() };
@@ -478,13 +494,7 @@ pub fn klipper_projection(
         .collect();
     Ok((
         proj,
-        ClockInfo {
-            t_start_s: t0,
-            sample_rate_hz: 1.0 / ts,
-            jitter_rms_s: jitter,
-            offset_s: 0.0,
-            offset_se_s: 0.0,
-        },
+        info,
         Orientation {
             gravity_dir: [gdir[0], gdir[1], gdir[2]],
             gravity_mm_s2: g,
@@ -492,6 +502,156 @@ pub fn klipper_projection(
             axis_variance_pct: 100.0 * along / total,
         },
     ))
+}
+
+/// A Klipper accelerometer log of a print, in the printer's axes, with the commanded x/y
+/// motion on its clock.
+#[derive(Debug, Clone)]
+pub struct PrintLog {
+    /// Sample time (s) of the uniform clock.
+    pub ts_s: f64,
+    /// The clock, with the command's t = 0 on it (`offset_s`).
+    pub clock: ClockInfo,
+    /// Commanded x and y (mm) at the log's samples.
+    pub cmd_mm: [Vec<f64>; 2],
+    /// Measured x and y acceleration (mm/s², gravity and the sensor's rotation removed).
+    pub acc_mm_s2: [Vec<f64>; 2],
+    /// The sensor's orientation per printer axis (gravity, and that axis' direction).
+    pub orientation: [Orientation; 2],
+    /// Lag of the command on the log (samples from the log's first sample).
+    pub lag_samples: f64,
+}
+
+/// Centred moving average over `width` samples (shorter at the ends).
+fn moving_average(v: &[f64], width: usize) -> Vec<f64> {
+    let n = v.len();
+    let mut prefix = Vec::with_capacity(n + 1);
+    prefix.push(0.0);
+    for x in v {
+        prefix.push(prefix[prefix.len() - 1] + x);
+    }
+    let half = width / 2;
+    (0..n)
+        .map(|i| {
+            let (lo, hi) = (i.saturating_sub(half), (i + width - half).min(n));
+            (prefix[hi] - prefix[lo]) / (hi - lo) as f64
+        })
+        .collect()
+}
+
+/// Reads a print's accelerometer log against its planned motion `planned` (x, y in mm at
+/// the log's mean sample time, the plan's t = 0 at index 0): the clock offset from the
+/// correlation of the commanded and measured horizontal acceleration magnitudes (which
+/// do not depend on the sensor's orientation), then the sensor's rotation as the
+/// orthonormal map (polar factor of the least-squares fit) from the commanded x/y
+/// accelerations to the three sensor channels. Callers refine the offset (it includes
+/// the axes' own delay).
+pub fn print_log(raw: &KlipperRaw, planned: &[[f64; 2]]) -> Result<PrintLog, DataError> {
+    let (ch, clock) = uniform_channels(raw)?;
+    let n = ch[0].len();
+    let ts = 1.0 / clock.sample_rate_hz;
+    let mean = Vector3::from_fn(|k, _| ch[k].iter().sum::<f64>() / n as f64);
+    let g = mean.norm();
+    let gdir = if g > 0.0 { mean / g } else { Vector3::z() };
+    let dyn_at = |i: usize| Vector3::new(ch[0][i], ch[1][i], ch[2][i]) - mean;
+    let horizontal: Vec<f64> = (0..n)
+        .map(|i| {
+            let d = dyn_at(i);
+            (d.norm_squared() - d.dot(&gdir).powi(2)).max(0.0).sqrt()
+        })
+        .collect();
+    let second = |v: &[f64], i: usize| -> f64 {
+        if i == 0 || i + 1 >= v.len() {
+            0.0
+        } else {
+            (v[i + 1] - 2.0 * v[i] + v[i - 1]) / (ts * ts)
+        }
+    };
+    let px: Vec<f64> = planned.iter().map(|p| p[0]).collect();
+    let py: Vec<f64> = planned.iter().map(|p| p[1]).collect();
+    let magnitude: Vec<f64> = (0..planned.len())
+        .map(|i| second(&px, i).hypot(second(&py, i)))
+        .collect();
+    let no_motion = || {
+        DataError::Unusable(
+            "the printed G-code and the accelerometer log do not correlate: the log has no motion, or is of another print"
+                .into(),
+        )
+    };
+    let (lag, sign) = correlation_lag(&magnitude, &horizontal, ts).ok_or_else(no_motion)?;
+    if sign < 0.0 {
+        return Err(no_motion());
+    }
+    let cmd_mm = [shift(&px, lag, n), shift(&py, lag, n)];
+    // The rotation is fitted below 10 Hz, where the axes follow their command (their
+    // resonances would otherwise mix the axes' phases into the fit): both sides through
+    // the same low-pass, two passes of a moving average 1/10 s wide.
+    let width = ((0.1 / ts).round() as usize).max(1);
+    let low = |v: Vec<f64>| moving_average(&moving_average(&v, width), width);
+    let acc_cmd: [Vec<f64>; 2] =
+        std::array::from_fn(|a| low((0..n).map(|i| second(&cmd_mm[a], i)).collect()));
+    let sensor_low: [Vec<f64>; 3] =
+        std::array::from_fn(|k| low((0..n).map(|i| ch[k][i] - mean[k]).collect()));
+    // Sensor channel k ≈ M[k][0]·ẍ + M[k][1]·ÿ (normal equations, 2×2).
+    let (mut sxx, mut sxy, mut syy) = (0.0, 0.0, 0.0);
+    let mut sd = [[0.0f64; 2]; 3];
+    for i in 0..n {
+        let (x, y) = (acc_cmd[0][i], acc_cmd[1][i]);
+        sxx += x * x;
+        sxy += x * y;
+        syy += y * y;
+        for k in 0..3 {
+            sd[k][0] += sensor_low[k][i] * x;
+            sd[k][1] += sensor_low[k][i] * y;
+        }
+    }
+    let det = sxx * syy - sxy * sxy;
+    if det.is_nan() || det <= 1e-12 * (sxx * syy).max(f64::MIN_POSITIVE) {
+        return Err(DataError::Unusable(
+            "the printed G-code does not move both x and y independently: the sensor's orientation cannot be found from it".into(),
+        ));
+    }
+    let m = nalgebra::Matrix3x2::from_fn(|k, j| {
+        let (b0, b1) = (sd[k][0], sd[k][1]);
+        if j == 0 {
+            (b0 * syy - b1 * sxy) / det
+        } else {
+            (b1 * sxx - b0 * sxy) / det
+        }
+    });
+    let svd = m.svd(true, true);
+    let rot = svd.u.expect("requested") * svd.v_t.expect("requested");
+    let total: f64 = (0..n)
+        .map(|i| dyn_at(i).norm_squared())
+        .sum::<f64>()
+        .max(f64::MIN_POSITIVE);
+    let mut acc_mm_s2: [Vec<f64>; 2] = [Vec::with_capacity(n), Vec::with_capacity(n)];
+    for i in 0..n {
+        let d = dyn_at(i);
+        for a in 0..2 {
+            acc_mm_s2[a].push(d.dot(&rot.column(a)));
+        }
+    }
+    let orientation = std::array::from_fn(|a| {
+        let along: f64 = acc_mm_s2[a].iter().map(|x| x * x).sum();
+        let dir = rot.column(a);
+        Orientation {
+            gravity_dir: [gdir[0], gdir[1], gdir[2]],
+            gravity_mm_s2: g,
+            axis_dir: [dir[0], dir[1], dir[2]],
+            axis_variance_pct: 100.0 * along / total,
+        }
+    });
+    let mut clock = clock;
+    clock.offset_s = clock.t_start_s + lag * ts;
+    Ok(PrintLog {
+        ts_s: ts,
+        clock,
+        cmd_mm,
+        acc_mm_s2,
+        orientation,
+        lag_samples: lag,
+    })
 }
 
 /// Parameters of Klipper's `TEST_RESONANCES` motion (today's Klipper defaults).
@@ -715,11 +875,6 @@ pub fn best_lag(model: &[f64], meas: &[f64], max_lag: i64) -> Option<(f64, f64)>
 /// command resampled on the measurement's samples and the lag (s; command t = 0 at
 /// measurement time lag) and the correlation's sign.
 pub fn align(cmd: &[f64], meas: &[f64], ts: f64) -> Option<(Vec<f64>, f64, f64)> {
-    use rustfft::num_complex::Complex64;
-    use rustfft::FftPlanner;
-    // On sums of blocks of samples at about 400 Hz (the band that moves an axis lies
-    // below 150 Hz): a few samples' precision, which the caller refines.
-    let dec = ((1.0 / ts / 400.0).floor() as usize).max(1);
     let acc_full: Vec<f64> = (0..cmd.len())
         .map(|i| {
             if i == 0 || i + 1 >= cmd.len() {
@@ -729,9 +884,25 @@ pub fn align(cmd: &[f64], meas: &[f64], ts: f64) -> Option<(Vec<f64>, f64, f64)>
             }
         })
         .collect();
+    let (lag_samples, sign) = correlation_lag(&acc_full, meas, ts)?;
+    // The command at the measurement's sample times.
+    let out = shift(cmd, lag_samples, meas.len());
+    Some((out, lag_samples * ts, sign))
+}
+
+/// The lag (samples, fractional) at which `signal` (its own t = 0 at sample 0) matches
+/// `meas` best — the largest |cross-correlation| of the two, means removed — and the
+/// correlation's sign. Computed on sums of blocks of samples at about 400 Hz (the band
+/// that moves an axis lies below 150 Hz): a few samples' precision, which callers refine.
+pub fn correlation_lag(signal: &[f64], meas: &[f64], ts: f64) -> Option<(f64, f64)> {
+    use rustfft::num_complex::Complex64;
+    use rustfft::FftPlanner;
+    let dec = ((1.0 / ts / 400.0).floor() as usize).max(1);
+    let mean_s = signal.iter().sum::<f64>() / signal.len().max(1) as f64;
+    let signal_c: Vec<f64> = signal.iter().map(|x| x - mean_s).collect();
     let mean_m = meas.iter().sum::<f64>() / meas.len() as f64;
     let meas_c: Vec<f64> = meas.iter().map(|m| m - mean_m).collect();
-    let (acc, mdec) = (block_sums(&acc_full, dec), block_sums(&meas_c, dec));
+    let (acc, mdec) = (block_sums(&signal_c, dec), block_sums(&meas_c, dec));
     let n = mdec.len();
     let len = (n + acc.len()).next_power_of_two();
     let mut a: Vec<Complex64> = (0..len)
@@ -776,10 +947,7 @@ pub fn align(cmd: &[f64], meas: &[f64], ts: f64) -> Option<(Vec<f64>, f64, f64)>
     } else {
         0.0
     };
-    let lag_samples = (l as f64 + frac) * dec as f64;
-    // The command at the measurement's sample times.
-    let out = shift(cmd, lag_samples, meas.len());
-    Some((out, lag_samples * ts, c0.signum()))
+    Some(((l as f64 + frac) * dec as f64, c0.signum()))
 }
 
 #[cfg(test)]

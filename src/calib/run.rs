@@ -174,6 +174,42 @@ pub fn fit_recording(
             }
             skipped = errors;
         }
+        Format::KlipperRaw if matches!(o.command, CommandSource::Gcode(_)) => {
+            // A log of a print: both axes moved, the command is the printed file's plan.
+            let CommandSource::Gcode(bytes) = &o.command else {
+                unreachable!("matched above")
+            };
+            let raw = data::read_klipper_raw(path)?;
+            let (log, planned) = aligned_print_log(&raw, profile, bytes)?;
+            let ts = log.ts_s;
+            let n = log.cmd_mm[0].len();
+            let mut errors = Vec::new();
+            for a in (0..2).filter(|&a| o.axis.is_none_or(|x| x == a)) {
+                let d = AxisData {
+                    ts_s: ts,
+                    t0_s: log.clock.t_start_s,
+                    cmd_mm: log.cmd_mm[a].clone(),
+                    meas: log.acc_mm_s2[a].clone(),
+                    channel: Channel::Acc,
+                };
+                let retime = |delta: f64| data::shift(&planned[a], log.lag_samples + delta / ts, n);
+                let prep = Prepared {
+                    orientation: Some(log.orientation[a]),
+                    command: "the printed G-code's planned motion, on the log's clock".into(),
+                    retime: Some(&retime),
+                    ..Prepared::default()
+                };
+                match identify(a, d, profile, log.clock, prep) {
+                    Ok(r) => axes.push(r),
+                    Err(e) if o.axis.is_none() => errors.push(e.to_string()),
+                    Err(e) => return Err(e),
+                }
+            }
+            if axes.is_empty() {
+                return Err(RunError::Unidentifiable(errors.join("; ")));
+            }
+            skipped = errors;
+        }
         Format::KlipperRaw => {
             let Some(a) = o.axis.or_else(|| axis_from_name(path)) else {
                 return Err(RunError::Unidentifiable(format!(
@@ -197,21 +233,7 @@ pub fn fit_recording(
                         Some(pieces),
                     )
                 }
-                CommandSource::Gcode(bytes) => {
-                    let mut p = profile.clone();
-                    p.sample_time_s = ts;
-                    let mut pos = Vec::new();
-                    plan::plan_reader(&bytes[..], &p, |s: &Sample| -> Result<(), PlanError> {
-                        pos.push(s.pos[a]);
-                        Ok(())
-                    })?;
-                    let first = pos.first().copied().unwrap_or(0.0);
-                    (
-                        pos.iter().map(|x| x - first).collect(),
-                        "the printed G-code's planned motion".to_string(),
-                        None,
-                    )
-                }
+                CommandSource::Gcode(_) => unreachable!("print logs are read above"),
             };
             // Klipper's PSD (the sign of the signal does not change it) beside the alignment.
             let (aligned, psd) = rayon::join(
@@ -305,6 +327,67 @@ pub fn fit_recording(
         axes,
         skipped,
     })
+}
+
+/// A Klipper accelerometer log of a print (`ACCELEROMETER_MEASURE`, or any raw file logged
+/// while printing) with the printed G-code's planned x/y motion aligned to its clock and
+/// the sensor's rotation removed ([`data::print_log`]); the clock offset then refined by
+/// fitting each axis with the offset as a parameter (weighted by the fits' standard
+/// errors). Returns the log and the plan (x, y at the log's sample time).
+pub fn aligned_print_log(
+    raw: &data::KlipperRaw,
+    profile: &Profile,
+    gcode: &[u8],
+) -> Result<(data::PrintLog, [Vec<f64>; 2]), RunError> {
+    let n_raw = raw.t_s.len();
+    let ts = (raw.t_s[n_raw - 1] - raw.t_s[0]) / (n_raw - 1) as f64;
+    let mut p = profile.clone();
+    p.sample_time_s = ts;
+    let mut planned = Vec::new();
+    plan::plan_reader(gcode, &p, |s: &Sample| -> Result<(), PlanError> {
+        planned.push([s.pos[0], s.pos[1]]);
+        Ok(())
+    })?;
+    if planned.len() < 3 {
+        return Err(RunError::Unidentifiable(
+            "the printed G-code has no motion".into(),
+        ));
+    }
+    let mut log = data::print_log(raw, &planned)?;
+    let plan_axis: [Vec<f64>; 2] = std::array::from_fn(|a| planned.iter().map(|q| q[a]).collect());
+    let n = log.cmd_mm[0].len();
+    let (mut num, mut den) = (0.0, 0.0);
+    #[allow(clippy::needless_range_loop)] // a indexes the log's and the plan's axes
+    for a in 0..2 {
+        let d = AxisData {
+            ts_s: ts,
+            t0_s: log.clock.t_start_s,
+            cmd_mm: log.cmd_mm[a].clone(),
+            meas: log.acc_mm_s2[a].clone(),
+            channel: Channel::Acc,
+        };
+        let retime = |delta: f64| data::shift(&plan_axis[a], log.lag_samples + delta / ts, n);
+        let Some((f0, z0)) = fit::initial_guess(&d) else {
+            continue;
+        };
+        if let Ok(fit) = fit::fit_axis(&d, f0, z0, Some(&retime)) {
+            let se = fit.clock_offset_se_s;
+            if se > 0.0 && se < ts && fit.variance_accounted_pct > 50.0 {
+                num += fit.clock_offset_s / (se * se);
+                den += 1.0 / (se * se);
+            }
+        }
+    }
+    if den > 0.0 {
+        let delta = num / den;
+        log.lag_samples += delta / ts;
+        log.clock.offset_s += delta;
+        log.clock.offset_se_s = den.sqrt().recip();
+        for (cmd, plan) in log.cmd_mm.iter_mut().zip(&plan_axis) {
+            *cmd = data::shift(plan, log.lag_samples, n);
+        }
+    }
+    Ok((log, plan_axis))
 }
 
 /// The command's extra delay against the measurement (s): the shift that best aligns the

@@ -43,6 +43,28 @@ pub fn klipper_raw_text(
         .map(|i| ax.step_with_acceleration(cmd[i]).1)
         .collect();
     let rms = (acc.iter().map(|a| a * a).sum::<f64>() / n as f64).sqrt();
+    let printer: Vec<[f64; 2]> = acc
+        .iter()
+        .map(|&a| {
+            let mut p = [0.0; 2];
+            p[axis] = a;
+            p
+        })
+        .collect();
+    sensor_text(8_123.456_789, ts, &printer, 0.02 * rms, seed)
+}
+
+/// A Klipper raw file's text from the printer's x/y accelerations (mm/s², one row per
+/// sample `ts` from host time `t_host`): a sensor mounted rotated 35° about the vertical
+/// and on its side, gravity, white noise of `noise_mm_s2`, ADXL345 counts (3.9 mg),
+/// timestamp jitter of 30 µs.
+pub fn sensor_text(
+    t_host: f64,
+    ts: f64,
+    printer_xy: &[[f64; 2]],
+    noise_mm_s2: f64,
+    seed: u64,
+) -> String {
     // Sensor axes: rotated 35° about the vertical, then on its side (90° about x).
     let (c, s) = (35f64.to_radians().cos(), 35f64.to_radians().sin());
     let rz = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]];
@@ -66,13 +88,11 @@ pub fn klipper_raw_text(
     };
     let count = 0.0039 * 9806.65;
     let mut text = String::from("#time,accel_x,accel_y,accel_z\n");
-    let t_host = 8_123.456_789;
-    for (k, a) in acc.iter().enumerate() {
-        let mut printer = [0.0, 0.0, 9806.65];
-        printer[axis] += a;
+    for (k, a) in printer_xy.iter().enumerate() {
+        let printer = [a[0], a[1], 9806.65];
         let mut row = format!("{:.6}", t_host + k as f64 * ts + 3e-5 * gauss());
         for rr in &r {
-            let v: f64 = (0..3).map(|j| rr[j] * printer[j]).sum::<f64>() + 0.02 * rms * gauss();
+            let v: f64 = (0..3).map(|j| rr[j] * printer[j]).sum::<f64>() + noise_mm_s2 * gauss();
             row.push_str(&format!(",{:.6}", (v / count).round() * count));
         }
         text.push_str(&row);
