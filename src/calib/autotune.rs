@@ -279,7 +279,9 @@ mod tests {
     /// numpy, `scv=5`) on `mode_psd(f_n, 0.08)` as `psd_sum`: per f_n the recommended
     /// shaper, then each shaper's (name, Hz, vibrations %, smoothing mm, max_accel).
     /// Reproduce: docs/CALIBRATION.md, "Klipper's shaper pick".
-    const KLIPPER: [(f64, &str, [(&str, f64, f64, f64, f64); 5]); 3] = [
+    /// (name, Hz, vibrations %, smoothing mm, max_accel mm/s²).
+    type Row = (&'static str, f64, f64, f64, f64);
+    const KLIPPER: [(f64, &str, [Row; 5]); 3] = [
         (
             35.0,
             "mzv",
