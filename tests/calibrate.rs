@@ -403,8 +403,9 @@ fn read_acc(path: &Path) -> (Vec<f64>, Vec<[f64; 2]>) {
 }
 
 /// A Klipper log of a print (`ACCELEROMETER_MEASURE` while printing): the printed G-code's
-/// motion through a plant, read by a rotated sensor on its side with gravity, counts,
-/// jitter, on a host clock 700 s in, the print starting 2.3 s after the log.
+/// motion through a plant (sensor noise 50 mm/s²), read by a rotated sensor on its side
+/// with gravity, counts, jitter, on a host clock 700 s in, the print starting 2.3 s after
+/// the log. The simulation's own §4 recording stays beside it as `print.csv`.
 /// Returns the log and the host time of the print's start.
 fn print_log(dir: &Path, gcode: &Path, base_path: &Path, plant_path: &Path) -> (PathBuf, f64) {
     let rec = dir.join("print.csv");
@@ -434,11 +435,11 @@ fn print_log(dir: &Path, gcode: &Path, base_path: &Path, plant_path: &Path) -> (
     let mut xy = vec![[0.0; 2]; pad];
     xy.append(&mut acc);
     xy.extend(std::iter::repeat_n([0.0; 2], (1.0 / ts) as usize));
-    let rms = (xy.iter().map(|a| a[0] * a[0] + a[1] * a[1]).sum::<f64>() / xy.len() as f64).sqrt();
+    // The simulation's sensor noise (50 mm/s²) is the log's: no more is added.
     let path = dir.join("adxl345-print.csv");
     std::fs::write(
         &path,
-        hfbf_gcode::calib::synth::sensor_text(700.0, ts, &xy, 0.02 * rms, 3),
+        hfbf_gcode::calib::synth::sensor_text(700.0, ts, &xy, 0.0, 3),
     )
     .unwrap();
     (path, 700.0 + pad as f64 * ts)
@@ -489,4 +490,79 @@ fn klipper_log_of_a_print_with_its_gcode() {
         (offset - start_s).abs() < 5e-5,
         "offset {offset} vs {start_s}"
     );
+}
+
+#[test]
+fn main_job_trains_on_a_klipper_log_of_a_print() {
+    let dir = tempfile::tempdir().unwrap();
+    let (base_path, base_v) = base(dir.path());
+    let plant_path = plant(dir.path(), &base_v, [(45.0, 0.06, 0.0), (70.0, 0.05, 0.0)]);
+    let gcode = root().join("gcode-samples/vase-spiral.gcode");
+    let (log, _) = print_log(dir.path(), &gcode, &base_path, &plant_path);
+    // The same run as a §4 recording (print_log's own simulation, on the command's clock).
+    let native = dir.path().join("print.csv");
+    let shape = |recording: &Path, extra: &[&str]| -> (Value, String) {
+        let report = dir.path().join("r.json");
+        let out = bin()
+            .arg(&gcode)
+            .arg("-o")
+            .arg(dir.path().join("shaped.gcode"))
+            .arg("--profile")
+            .arg(&base_path)
+            .arg("--plant")
+            .arg(&plant_path)
+            .arg("--recording")
+            .arg(recording)
+            .args(extra)
+            .arg("--report")
+            .arg(&report)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let r = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+        (r, String::from_utf8_lossy(&out.stderr).into_owned())
+    };
+    let (from_log, err_log) = shape(&log, &[]);
+    let (from_native, _) = shape(&native, &[]);
+    assert!(
+        !err_log.contains("not be trusted") && !err_log.contains("not trained"),
+        "{err_log}"
+    );
+    for a in ["x", "y"] {
+        let rms = |r: &Value, k: &str| r[k]["axes"][a]["rms_error_um"].as_f64().unwrap();
+        let (log_um, native_um, original_um) = (
+            rms(&from_log, "shaped"),
+            rms(&from_native, "shaped"),
+            rms(&from_log, "original"),
+        );
+        eprintln!("{a}: original {original_um:.2} µm, trained on the §4 recording {native_um:.2}, on the Klipper log {log_um:.2}");
+        // The log trains the controller as well as the same run's §4 recording does
+        // (same motion, same noise; the log adds counts, jitter, rotation, clock offset).
+        // Whether that training helps is the hybrid's business, not the reader's: on
+        // this run (accelerations only) it does on x and not on y.
+        assert!(
+            (log_um - native_um).abs() < 0.05 * native_um + 0.1,
+            "{a}: {log_um} vs {native_um}"
+        );
+    }
+    // Without the printed G-code, a Klipper log of another file is refused as unrelated.
+    let other = root().join("gcode-samples/cube.gcode");
+    bin()
+        .arg(&other)
+        .arg("-o")
+        .arg(dir.path().join("s2.gcode"))
+        .arg("--profile")
+        .arg(&base_path)
+        .arg("--recording")
+        .arg(&log)
+        .assert()
+        .failure()
+        .stderr(
+            predicate::str::contains("do not correlate")
+                .or(predicate::str::contains("not determine")),
+        );
 }

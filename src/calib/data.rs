@@ -107,7 +107,10 @@ fn check_clipping(name: &str, v: &[f64]) -> Result<(), DataError> {
         return Ok(());
     }
     let at = v.iter().filter(|x| x.abs() >= max * (1.0 - 1e-9)).count();
-    if at > 10 && at * 2000 > v.len() {
+    // Over 1 in 2000 samples at the largest magnitude: clipped, unless nearly every
+    // sample is there (a constant channel: gravity on a quiet axis, noise below a count).
+    let constant = at * 1000 > v.len() * 999;
+    if at > 10 && at * 2000 > v.len() && !constant {
         return Err(DataError::Unusable(format!(
             "{name}: the sensor is clipped: {at} samples sit at ±{max:.0} mm/s², its full range; \
              lower the test acceleration (accel_per_hz) or raise the accelerometer's range"
@@ -619,6 +622,22 @@ pub fn print_log(raw: &KlipperRaw, planned: &[[f64; 2]]) -> Result<PrintLog, Dat
             (b1 * sxx - b0 * sxy) / det
         }
     });
+    // The command must explain the slow motion the sensor saw, or this log is of
+    // another print (or another part of the file).
+    let (mut res, mut tot) = (0.0, 0.0);
+    for i in 0..n {
+        for k in 0..3 {
+            let fit = m[(k, 0)] * acc_cmd[0][i] + m[(k, 1)] * acc_cmd[1][i];
+            res += (sensor_low[k][i] - fit).powi(2);
+            tot += sensor_low[k][i].powi(2);
+        }
+    }
+    let explained_pct = 100.0 * (1.0 - res / tot.max(f64::MIN_POSITIVE));
+    if explained_pct < 50.0 {
+        return Err(DataError::Unusable(format!(
+            "the printed G-code explains {explained_pct:.0} % of the motion the accelerometer saw (below 10 Hz): the log and the G-code do not correlate — a log of another print?"
+        )));
+    }
     let svd = m.svd(true, true);
     let rot = svd.u.expect("requested") * svd.v_t.expect("requested");
     let total: f64 = (0..n)

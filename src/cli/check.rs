@@ -64,7 +64,7 @@ fn slack(name: &str) -> f64 {
 }
 
 pub fn run(args: CheckArgs) -> anyhow::Result<()> {
-    let job = Job::from_settings(&args.settings)?;
+    let job = Job::from_settings(&args.settings, None)?;
     let mut files: Vec<PathBuf> = std::fs::read_dir(&args.dir)
         .with_context(|| format!("cannot read {}", args.dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))

@@ -13,7 +13,7 @@ use super::output::{
     ensure_not_input, ensure_report_path, open_input, plan_error, write_text, AtomicFile,
 };
 use crate::control::track::Controller;
-use crate::io::recording::RecordingReader;
+use crate::io::recording::{Channels, RecordingReader, Row};
 use crate::model::SimOptions;
 use crate::plan::firmware::{HostStats, HostTiming};
 use crate::plan::Law;
@@ -37,9 +37,15 @@ pub struct ShapeSettings {
           value_parser = clap::builder::PossibleValuesParser::new(Controller::names()))]
     pub controller: String,
     /// Train the hybrid controller on this recording of a real (or simulated) run first
-    /// (CONTRACTS §4), then shape on its own predictions, without a virtual printer.
+    /// (CONTRACTS §4, or a Klipper raw accelerometer file logged while printing), then
+    /// shape on its own predictions, without a virtual printer.
     #[arg(long, value_name = "R.csv")]
     pub recording: Option<PathBuf>,
+    /// For a Klipper raw --recording: the G-code that was printed while it was logged
+    /// (its planned motion is the command; the clock offset and the sensor's rotation are
+    /// found from the data) [default: the input G-code].
+    #[arg(long, value_name = "PRINTED.gcode", requires = "recording")]
+    pub recording_gcode: Option<PathBuf>,
     /// Safety limit: largest distance the shaped command may be from the planned path (mm).
     /// A hybrid run that exceeds it is redone with fbs (and says so). Legitimate
     /// compensation of static errors reached 3.4 mm on the shared real files.
@@ -170,12 +176,15 @@ pub struct Job {
     pub tolerance_mm: f64,
     pub quiet: bool,
     pub recording: Option<PathBuf>,
+    /// A Klipper raw --recording, read and aligned with its printed G-code.
+    pub klipper_log: Option<(Channels, Vec<Row>)>,
     pub max_deviation_mm: f64,
     pub hold_rest_s: f64,
 }
 
 impl Job {
-    pub fn from_settings(s: &ShapeSettings) -> anyhow::Result<Job> {
+    /// `input`: the file being shaped (the default printed G-code of a Klipper log).
+    pub fn from_settings(s: &ShapeSettings, input: Option<&Path>) -> anyhow::Result<Job> {
         let model = super::load_profile(s.profile.as_deref())?;
         let plant = match &s.plant {
             Some(p) => Profile::from_file(p)?,
@@ -205,6 +214,17 @@ impl Job {
                 s.controller
             );
         }
+        let klipper_log = match &s.recording {
+            Some(path)
+                if crate::calib::data::detect(path)? == crate::calib::data::Format::KlipperRaw =>
+            {
+                let printed = s.recording_gcode.as_deref().or(input).ok_or_else(|| {
+                    anyhow::anyhow!("{}: a Klipper accelerometer log needs the G-code that was printed: give --recording-gcode", path.display())
+                })?;
+                Some(klipper_training_rows(path, printed, &model)?)
+            }
+            _ => None,
+        };
         let hold_rest_s = s
             .hold_rest_ms
             .map_or_else(|| crate::shape::default_hold_rest_s(&model), |ms| ms * 1e-3);
@@ -216,10 +236,41 @@ impl Job {
             tolerance_mm: s.tolerance,
             quiet: s.quiet,
             recording: s.recording.clone(),
+            klipper_log,
             max_deviation_mm: s.max_deviation,
             hold_rest_s,
         })
     }
+}
+
+/// Rows (t, cmd, acc) of a Klipper accelerometer log of a print, in the printer's axes,
+/// with the printed G-code's planned motion on the log's clock
+/// ([`crate::calib::run::aligned_print_log`]).
+fn klipper_training_rows(
+    log_path: &Path,
+    printed: &Path,
+    profile: &Profile,
+) -> anyhow::Result<(Channels, Vec<Row>)> {
+    let raw = crate::calib::data::read_klipper_raw(log_path)?;
+    let gcode = std::fs::read(printed)
+        .map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", printed.display()))?;
+    let (log, _) = crate::calib::run::aligned_print_log(&raw, profile, &gcode)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", log_path.display()))?;
+    let t0 = log.clock.t_start_s;
+    let rows = (0..log.cmd_mm[0].len())
+        .map(|i| Row {
+            t_s: t0 + i as f64 * log.ts_s,
+            cmd: [log.cmd_mm[0][i], log.cmd_mm[1][i]],
+            pos: [f64::NAN; 2],
+            acc: [log.acc_mm_s2[0][i], log.acc_mm_s2[1][i]],
+        })
+        .collect();
+    let channels = Channels {
+        cmd: [true, true],
+        pos: [false, false],
+        acc: [true, true],
+    };
+    Ok((channels, rows))
 }
 
 fn map_shape_error(input: &Path, e: ShapeError) -> anyhow::Error {
@@ -325,9 +376,13 @@ pub fn shape_file(
                         pb.set_position(b)
                     }
                 },
-                |shaper| match &recording {
-                    None => Ok(None),
-                    Some(path) => {
+                |shaper| match (&job.klipper_log, &recording) {
+                    (Some((channels, rows)), _) => {
+                        let mut it = rows.iter().copied();
+                        Ok(Some(shaper.pretrain_rows(*channels, || Ok(it.next()))?))
+                    }
+                    (None, None) => Ok(None),
+                    (None, Some(path)) => {
                         let mut rec = RecordingReader::open(path)?;
                         Ok(Some(shaper.pretrain(&mut rec)?))
                     }
@@ -560,6 +615,7 @@ fn compare_rows(job: &Job, input: &Path) -> anyhow::Result<Vec<CompareRow>> {
                 tolerance_mm: job.tolerance_mm,
                 quiet: true,
                 recording: None,
+                klipper_log: None,
                 max_deviation_mm: job.max_deviation_mm,
                 hold_rest_s: job.hold_rest_s,
             };
@@ -679,7 +735,7 @@ pub fn run_main(args: MainArgs) -> anyhow::Result<()> {
         ensure_report_path(r, &input)?;
         ensure_not_input(r, &dest)?;
     }
-    let job = Job::from_settings(&args.settings)?;
+    let job = Job::from_settings(&args.settings, Some(&input))?;
     let want = args.report.is_some() || args.html.is_some();
     let (stats, report) = shape_file(&job, &input, &dest, want, args.compare)?;
     if let (Some(path), Some(r)) = (&args.report, &report) {
@@ -700,7 +756,7 @@ pub fn run_main(args: MainArgs) -> anyhow::Result<()> {
 
 /// Many files, on every core.
 pub fn run_many(args: ShapeManyArgs) -> anyhow::Result<()> {
-    let job = Job::from_settings(&args.settings)?;
+    let job = Job::from_settings(&args.settings, None)?;
     std::fs::create_dir_all(&args.out_dir)
         .with_context(|| format!("cannot create {}", args.out_dir.display()))?;
     let results: Vec<anyhow::Result<String>> = args

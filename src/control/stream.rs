@@ -19,7 +19,7 @@ use super::fbs::{FbfBasis, StandardFbf};
 use super::hybrid::{HybridFbf, Measured};
 use super::shaper::InputShaper;
 use super::track::{Controller, TrackError};
-use crate::io::recording::{RecordingError, RecordingReader, Resampler, Row};
+use crate::io::recording::{Channels, RecordingError, RecordingReader, Resampler, Row};
 use crate::model::{SimOptions, VirtualPrinter};
 use crate::profile::Profile;
 
@@ -207,13 +207,23 @@ impl StreamShaper {
         &mut self,
         rec: &mut RecordingReader<R>,
     ) -> Result<PretrainSummary, RecordingError> {
+        let ch = rec.channels;
+        self.pretrain_rows(ch, || rec.next_row())
+    }
+
+    /// [`StreamShaper::pretrain`] from rows of any source (`next` gives them in time
+    /// order, `Ok(None)` at the end), with these channels present.
+    pub fn pretrain_rows(
+        &mut self,
+        ch: Channels,
+        mut next: impl FnMut() -> Result<Option<Row>, RecordingError>,
+    ) -> Result<PretrainSummary, RecordingError> {
         let Kind::Hybrid {
             ctl, plant, batch, ..
         } = &mut self.kind
         else {
             return Ok(PretrainSummary::default());
         };
-        let ch = rec.channels;
         let mut summary = PretrainSummary::default();
         for a in 0..2 {
             summary.channel[a] = if ch.cmd[a] && ch.pos[a] {
@@ -248,7 +258,7 @@ impl StreamShaper {
                 summary.samples[a] += rows.len() as u64;
             }
         };
-        while let Some(row) = rec.next_row()? {
+        while let Some(row) = next()? {
             rs.push(row, &mut grid);
             for r in grid.drain(..) {
                 buf.push(r);
