@@ -349,12 +349,14 @@ fn klipper_files_across_the_band_beat_klippers_psd_peak() {
         hz_per_s: 2.0,
         ..KlipperTest::default()
     };
-    // (axis, f_n, ζ, friction mN): low, high and heavily damped modes.
+    // (axis, f_n, ζ, friction mN): low, high and heavily damped modes; at 110 Hz the
+    // first offset landed in a neighbouring valley of the offset's periodic objective.
     for (i, &(axis, f_n, zeta, friction)) in [
         (0, 25.0, 0.05, 0.0),
         (1, 85.0, 0.12, 0.0),
         (0, 130.0, 0.05, 40.0),
         (1, 20.0, 0.1, 100.0),
+        (1, 110.0, 0.06, 60.0),
     ]
     .iter()
     .enumerate()

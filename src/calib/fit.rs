@@ -604,11 +604,18 @@ pub fn fit_axis(
                 lambda *= 10.0;
                 continue;
             };
-            let dp = ch.solve(&jtr);
+            let mut dp = ch.solve(&jtr);
             // Converged: the step's predicted decrease is a negligible part of the sum
             // (parameters within a few hundredths of their standard errors).
             if dp.dot(&jtr) < 1e-8 * rss {
                 break;
+            }
+            // The objective repeats in the offset every period of the mode: a step of
+            // more than 1/50 period could land in the next valley (a quarter period off
+            // with the sign of the response flipped); such steps are shortened.
+            let max_offset_step = 0.02 * std::f64::consts::TAU / p[0].exp();
+            if dp[2].abs() > max_offset_step {
+                dp *= max_offset_step / dp[2].abs();
             }
             let q = [p[0] + dp[0], clamp_zeta(p[1] + dp[1]), p[2] + dp[2]];
             let cmd_q = match retime {

@@ -473,8 +473,30 @@ fn identify(
             "axis {name}: the measured response does not follow the command (coherence below 0.5 everywhere the command excites, {lo:.0}–{hi:.0} Hz): a recording of another axis, or of no motion?"
         )));
     };
-    let fit = fit::fit_axis(&d, f0, z0, prep.retime)
+    let mut fit = fit::fit_axis(&d, f0, z0, prep.retime)
         .map_err(|e| RunError::Unidentifiable(format!("axis {name}: {e}")))?;
+    // The offset's objective repeats every period of the mode: if the fitted model's
+    // phase still disagrees with the measured response's by over 1/20 period, the fit
+    // started in a neighbouring valley; it is fitted again from the phase's offset and
+    // the better fit kept.
+    if let Some(rt) = prep.retime {
+        let mut d1 = d.clone();
+        d1.cmd_mm = rt(fit.clock_offset_s);
+        let s1 = fit::frequency_response(&d1);
+        let delta = phase_delay_s(&s1, fit.frequency_hz, fit.damping_ratio);
+        if delta.abs() > 0.05 / fit.frequency_hz {
+            let base = fit.clock_offset_s + delta;
+            d1.cmd_mm = rt(base);
+            let rt2 = |x: f64| rt(base + x);
+            if let Ok(mut f2) = fit::fit_axis(&d1, fit.frequency_hz, fit.damping_ratio, Some(&rt2))
+            {
+                if f2.variance_accounted_pct > fit.variance_accounted_pct {
+                    f2.clock_offset_s += base;
+                    fit = f2;
+                }
+            }
+        }
+    }
     // The fitted clock offset: the command re-timed, the frequency response's phase
     // turned by it (H1 of a command delayed by δ more is H1·e^{jωδ}).
     let offset = fit.clock_offset_s;
