@@ -525,6 +525,19 @@ pub struct PrintLog {
     pub lag_samples: f64,
 }
 
+impl PrintLog {
+    /// Printer axis `a`'s command and measured acceleration.
+    pub fn axis_data(&self, a: usize) -> AxisData {
+        AxisData {
+            ts_s: self.ts_s,
+            t0_s: self.clock.t_start_s,
+            cmd_mm: self.cmd_mm[a].clone(),
+            meas: self.acc_mm_s2[a].clone(),
+            channel: Channel::Acc,
+        }
+    }
+}
+
 /// Centred moving average over `width` samples (shorter at the ends).
 fn moving_average(v: &[f64], width: usize) -> Vec<f64> {
     let n = v.len();

@@ -105,6 +105,59 @@ pub enum FitError {
     Data(String),
 }
 
+/// One sample interval of the unit-mass axis at (ω, ζ) under first-order hold, as scalars
+/// (the recursions are a few multiply-adds per sample): state transition Φ = [p00 p01;
+/// p10 p11], the command's Γ0 = (a0, a1) and its slope's Γ1 = (b0, b1), c = 2ζω, k = ω².
+struct Step {
+    p00: f64,
+    p01: f64,
+    p10: f64,
+    p11: f64,
+    a0: f64,
+    a1: f64,
+    b0: f64,
+    b1: f64,
+    c: f64,
+    k: f64,
+}
+
+impl Step {
+    fn new(omega: f64, zeta: f64, ts_s: f64) -> Step {
+        let model = AxisModel {
+            mass_kg: 1.0,
+            damping_kg_s: 2.0 * zeta * omega,
+            stiffness_kg_s2: omega * omega,
+        };
+        let disc = DiscreteAxis::from_model(&model, ts_s);
+        let (ph, g0, g1) = (disc.phi(), disc.gamma0(), disc.gamma1());
+        Step {
+            p00: ph[(0, 0)],
+            p01: ph[(0, 1)],
+            p10: ph[(1, 0)],
+            p11: ph[(1, 1)],
+            a0: g0[0],
+            a1: g0[1],
+            b0: g1[0],
+            b1: g1[1],
+            c: model.damping_kg_s,
+            k: model.stiffness_kg_s2,
+        }
+    }
+}
+
+/// u̇ at sample i as CONTRACTS §1 defines it at a sample instant (the mean of its left and
+/// right limits, the central difference; one-sided at the last sample, 0 at the first,
+/// where the axis starts at rest).
+fn command_slope(u: &[f64], i: usize, inv_ts: f64) -> f64 {
+    if i == 0 {
+        0.0
+    } else if i + 1 == u.len() {
+        0.5 * (u[i] - u[i - 1]) * inv_ts
+    } else {
+        0.5 * (u[i + 1] - u[i - 1]) * inv_ts
+    }
+}
+
 /// Outputs of the model at (ω, ζ): the two regressors.
 #[derive(Default)]
 struct Responses {
@@ -124,17 +177,18 @@ fn responses(
     phi_sign_mm_s2: f64,
     r: &mut Responses,
 ) {
-    let model = AxisModel {
-        mass_kg: 1.0,
-        damping_kg_s: 2.0 * zeta * omega,
-        stiffness_kg_s2: omega * omega,
-    };
-    let disc = DiscreteAxis::from_model(&model, d.ts_s);
-    let (ph, g0, g1) = (disc.phi(), disc.gamma0(), disc.gamma1());
-    // Scalar copies: the recursion is a few multiply-adds per sample.
-    let (p00, p01, p10, p11) = (ph[(0, 0)], ph[(0, 1)], ph[(1, 0)], ph[(1, 1)]);
-    let (a0, a1, b0, b1) = (g0[0], g0[1], g1[0], g1[1]);
-    let (c, k) = (model.damping_kg_s, model.stiffness_kg_s2);
+    let Step {
+        p00,
+        p01,
+        p10,
+        p11,
+        a0,
+        a1,
+        b0,
+        b1,
+        c,
+        k,
+    } = Step::new(omega, zeta, d.ts_s);
     let inv_k = 1.0 / k;
     let u = cmd_mm;
     let n = u.len();
@@ -201,13 +255,7 @@ fn responses(
             0.5 * (w_prev + w_int)
         };
         if acc {
-            let ud = if i == 0 {
-                0.0
-            } else if last {
-                0.5 * (u[i] - u[i - 1]) * inv_ts
-            } else {
-                0.5 * (u[i + 1] - u[i - 1]) * inv_ts
-            };
+            let ud = command_slope(u, i, inv_ts);
             out_u[i] = (k * u[i] + c * ud) - (c * v + k * y);
             out_f[i] = w_here - (c * vf + k * yf);
         } else {
@@ -236,16 +284,18 @@ fn responses(
 /// The channel's response to the command alone (no friction): what the Jacobian's
 /// finite differences need, a quarter of [`responses`]' work.
 fn linear_response(d: &AxisData, cmd_mm: &[f64], omega: f64, zeta: f64, out: &mut Vec<f64>) {
-    let model = AxisModel {
-        mass_kg: 1.0,
-        damping_kg_s: 2.0 * zeta * omega,
-        stiffness_kg_s2: omega * omega,
-    };
-    let disc = DiscreteAxis::from_model(&model, d.ts_s);
-    let (ph, g0, g1) = (disc.phi(), disc.gamma0(), disc.gamma1());
-    let (p00, p01, p10, p11) = (ph[(0, 0)], ph[(0, 1)], ph[(1, 0)], ph[(1, 1)]);
-    let (a0, a1, b0, b1) = (g0[0], g0[1], g1[0], g1[1]);
-    let (c, k) = (model.damping_kg_s, model.stiffness_kg_s2);
+    let Step {
+        p00,
+        p01,
+        p10,
+        p11,
+        a0,
+        a1,
+        b0,
+        b1,
+        c,
+        k,
+    } = Step::new(omega, zeta, d.ts_s);
     let u = cmd_mm;
     let n = u.len();
     let inv_ts = 1.0 / d.ts_s;
@@ -256,13 +306,7 @@ fn linear_response(d: &AxisData, cmd_mm: &[f64], omega: f64, zeta: f64, out: &mu
     let acc = d.channel == Channel::Acc;
     for i in 0..n {
         out[i] = if acc {
-            let ud = if i == 0 {
-                0.0
-            } else if i + 1 == n {
-                0.5 * (u[i] - u[i - 1]) * inv_ts
-            } else {
-                0.5 * (u[i + 1] - u[i - 1]) * inv_ts
-            };
+            let ud = command_slope(u, i, inv_ts);
             (k * u[i] + c * ud) - (c * v + k * y)
         } else {
             y

@@ -156,23 +156,21 @@ pub fn fit_recording(
     match format {
         Format::Native => {
             let (list, clock) = data::native_axes(path, o.axis)?;
-            let mut errors = Vec::new();
             for (a, d) in list {
                 let prep = Prepared {
                     command: "the recording's cmd column".to_string(),
                     ..Prepared::default()
                 };
-                match identify(a, d, profile, clock, prep) {
-                    Ok(r) => axes.push(r),
-                    // Without --axis, an axis that only moved to park is left out.
-                    Err(e) if o.axis.is_none() => errors.push(e.to_string()),
-                    Err(e) => return Err(e),
-                }
+                keep(
+                    identify(a, d, profile, clock, prep),
+                    o.axis,
+                    &mut axes,
+                    &mut skipped,
+                )?;
             }
             if axes.is_empty() {
-                return Err(RunError::Unidentifiable(errors.join("; ")));
+                return Err(RunError::Unidentifiable(skipped.join("; ")));
             }
-            skipped = errors;
         }
         Format::KlipperRaw if matches!(o.command, CommandSource::Gcode(_)) => {
             // A log of a print: both axes moved, the command is the printed file's plan.
@@ -180,18 +178,12 @@ pub fn fit_recording(
                 unreachable!("matched above")
             };
             let raw = data::read_klipper_raw(path)?;
-            let (log, planned) = aligned_print_log(&raw, profile, bytes)?;
+            // Each axis' fit below determines the offset itself.
+            let (log, planned) = aligned_print_log(&raw, profile, bytes, false)?;
             let ts = log.ts_s;
             let n = log.cmd_mm[0].len();
-            let mut errors = Vec::new();
             for a in (0..2).filter(|&a| o.axis.is_none_or(|x| x == a)) {
-                let d = AxisData {
-                    ts_s: ts,
-                    t0_s: log.clock.t_start_s,
-                    cmd_mm: log.cmd_mm[a].clone(),
-                    meas: log.acc_mm_s2[a].clone(),
-                    channel: Channel::Acc,
-                };
+                let d = log.axis_data(a);
                 let retime = |delta: f64| data::shift(&planned[a], log.lag_samples + delta / ts, n);
                 let prep = Prepared {
                     orientation: Some(log.orientation[a]),
@@ -199,16 +191,16 @@ pub fn fit_recording(
                     retime: Some(&retime),
                     ..Prepared::default()
                 };
-                match identify(a, d, profile, log.clock, prep) {
-                    Ok(r) => axes.push(r),
-                    Err(e) if o.axis.is_none() => errors.push(e.to_string()),
-                    Err(e) => return Err(e),
-                }
+                keep(
+                    identify(a, d, profile, log.clock, prep),
+                    o.axis,
+                    &mut axes,
+                    &mut skipped,
+                )?;
             }
             if axes.is_empty() {
-                return Err(RunError::Unidentifiable(errors.join("; ")));
+                return Err(RunError::Unidentifiable(skipped.join("; ")));
             }
-            skipped = errors;
         }
         Format::KlipperRaw => {
             let Some(a) = o.axis.or_else(|| axis_from_name(path)) else {
@@ -329,15 +321,33 @@ pub fn fit_recording(
     })
 }
 
+/// Keeps an axis' report; without `--axis` (`only`), an axis that cannot be identified
+/// (one that only moved to park) is listed with the reason instead.
+fn keep(
+    report: Result<AxisReport, RunError>,
+    only: Option<usize>,
+    axes: &mut Vec<AxisReport>,
+    skipped: &mut Vec<String>,
+) -> Result<(), RunError> {
+    match report {
+        Ok(r) => axes.push(r),
+        Err(e) if only.is_none() => skipped.push(e.to_string()),
+        Err(e) => return Err(e),
+    }
+    Ok(())
+}
+
 /// A Klipper accelerometer log of a print (`ACCELEROMETER_MEASURE`, or any raw file logged
 /// while printing) with the printed G-code's planned x/y motion aligned to its clock and
-/// the sensor's rotation removed ([`data::print_log`]); the clock offset then refined by
-/// fitting each axis with the offset as a parameter (weighted by the fits' standard
-/// errors). Returns the log and the plan (x, y at the log's sample time).
+/// the sensor's rotation removed ([`data::print_log`]); with `refine_offset`, the clock
+/// offset then refined by fitting each axis with the offset as a parameter (weighted by
+/// the fits' standard errors). Returns the log and the plan (x, y at the log's sample
+/// time).
 pub fn aligned_print_log(
     raw: &data::KlipperRaw,
     profile: &Profile,
     gcode: &[u8],
+    refine_offset: bool,
 ) -> Result<(data::PrintLog, [Vec<f64>; 2]), RunError> {
     let n_raw = raw.t_s.len();
     let ts = (raw.t_s[n_raw - 1] - raw.t_s[0]) / (n_raw - 1) as f64;
@@ -355,17 +365,14 @@ pub fn aligned_print_log(
     }
     let mut log = data::print_log(raw, &planned)?;
     let plan_axis: [Vec<f64>; 2] = std::array::from_fn(|a| planned.iter().map(|q| q[a]).collect());
+    if !refine_offset {
+        return Ok((log, plan_axis));
+    }
     let n = log.cmd_mm[0].len();
     let (mut num, mut den) = (0.0, 0.0);
     #[allow(clippy::needless_range_loop)] // a indexes the log's and the plan's axes
     for a in 0..2 {
-        let d = AxisData {
-            ts_s: ts,
-            t0_s: log.clock.t_start_s,
-            cmd_mm: log.cmd_mm[a].clone(),
-            meas: log.acc_mm_s2[a].clone(),
-            channel: Channel::Acc,
-        };
+        let d = log.axis_data(a);
         let retime = |delta: f64| data::shift(&plan_axis[a], log.lag_samples + delta / ts, n);
         let Some((f0, z0)) = fit::initial_guess(&d) else {
             continue;

@@ -254,7 +254,7 @@ fn klipper_training_rows(
     let raw = crate::calib::data::read_klipper_raw(log_path)?;
     let gcode = std::fs::read(printed)
         .map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", printed.display()))?;
-    let (log, _) = crate::calib::run::aligned_print_log(&raw, profile, &gcode)
+    let (log, _) = crate::calib::run::aligned_print_log(&raw, profile, &gcode, true)
         .map_err(|e| anyhow::anyhow!("{}: {e}", log_path.display()))?;
     let t0 = log.clock.t_start_s;
     let rows = (0..log.cmd_mm[0].len())
