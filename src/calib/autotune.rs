@@ -120,11 +120,13 @@ fn max_accel(s: &InputShaper) -> f64 {
     left
 }
 
-/// V(f) at the bins `f0 + k·df`, k < n, for a mode of damping ratio `zeta`, added into
-/// `out` as the running maximum over damping ratios.
-fn residual_max_into(s: &InputShaper, zeta: f64, f0: f64, df: f64, out: &mut [f64]) {
+/// V(f)² at the bins `f0 + k·df`, k < n, for a mode of damping ratio `zeta`, added into
+/// `out` as the running maximum over damping ratios (squared: the square root, a tenth
+/// of the whole auto-tuning's time as `hypot`, is taken once per bin by the caller).
+fn residual_sq_max_into(s: &InputShaper, zeta: f64, f0: f64, df: f64, out: &mut [f64]) {
     let t_n = s.times_s.last().copied().unwrap_or(0.0);
     let inv_sum = 1.0 / s.amplitudes.iter().sum::<f64>();
+    let inv_sum_sq = inv_sum * inv_sum;
     let dd = (1.0 - zeta * zeta).sqrt();
     let tau = std::f64::consts::TAU;
     // Term i at frequency f: A_i·exp(2πf·(−ζ(t_n − t_i) + j·d·t_i)) = A_i·z_i^f.
@@ -143,7 +145,7 @@ fn residual_max_into(s: &InputShaper, zeta: f64, f0: f64, df: f64, out: &mut [f6
             sum += *w;
             *w *= *step;
         }
-        *o = o.max(sum.norm() * inv_sum);
+        *o = o.max(sum.norm_sqr() * inv_sum_sq);
     }
 }
 
@@ -164,11 +166,11 @@ fn fit_shaper(kind: ShaperKind, min_freq: f64, f0: f64, df: f64, psd: &[f64]) ->
         let mut vibrations = 0.0f64;
         for &zeta in &TEST_DAMPING_RATIOS {
             vals.iter_mut().for_each(|v| *v = 0.0);
-            residual_max_into(&s, zeta, f0, df, &mut vals);
+            residual_sq_max_into(&s, zeta, f0, df, &mut vals);
             let remaining: f64 = vals
                 .iter()
                 .zip(psd)
-                .map(|(v, p)| (v * p - threshold).max(0.0))
+                .map(|(v, p)| (v.sqrt() * p - threshold).max(0.0))
                 .sum();
             vibrations = vibrations.max(if all > 0.0 { remaining / all } else { 0.0 });
         }
@@ -350,8 +352,8 @@ mod tests {
     fn recurrence_matches_the_direct_residual() {
         let s = InputShaper::design(ShaperKind::ThreeHumpEi, 60.0, 0.1).unwrap();
         let mut out = vec![0.0; 128];
-        residual_max_into(&s, 0.075, 3.0, 1.5625, &mut out);
-        for (k, v) in out.iter().enumerate() {
+        residual_sq_max_into(&s, 0.075, 3.0, 1.5625, &mut out);
+        for (k, v) in out.iter().map(|v| v.sqrt()).enumerate() {
             let direct = s.residual_vibration(3.0 + 1.5625 * k as f64, 0.075);
             assert!((v - direct).abs() < 1e-9, "{k}: {v} vs {direct}");
         }

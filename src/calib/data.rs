@@ -263,6 +263,60 @@ struct RawChunk {
     lines: u64,
     /// The first bad line: (line within the chunk, 1-based column, message).
     error: Option<(u64, u64, String)>,
+    /// The first row whose time does not exceed the one before it in the chunk.
+    not_increasing: Option<usize>,
+}
+
+/// One row exactly as Klipper writes it (four `%.6f`-style fields, commas, `\n` or
+/// `\r\n`), read in one pass from `text[pos..]`: the row and where the next line starts.
+/// `None` for anything else (comments, spaces, exponents, errors), which
+/// [`parse_raw_chunk`] then reads line by line.
+#[inline]
+fn fast_row(text: &[u8], mut pos: usize) -> Option<([f64; 4], usize)> {
+    const POW10: [f64; 16] = [
+        1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11, 1e12, 1e13, 1e14, 1e15,
+    ];
+    let mut v = [0.0; 4];
+    for (k, slot) in v.iter_mut().enumerate() {
+        let neg = text.get(pos) == Some(&b'-');
+        pos += usize::from(neg);
+        let (mut mantissa, mut count, mut frac) = (0u64, 0u32, 0usize);
+        while let Some(&c) = text.get(pos) {
+            if !c.is_ascii_digit() {
+                break;
+            }
+            mantissa = mantissa * 10 + u64::from(c - b'0');
+            count += 1;
+            pos += 1;
+        }
+        if text.get(pos) == Some(&b'.') {
+            pos += 1;
+            while let Some(&c) = text.get(pos) {
+                if !c.is_ascii_digit() {
+                    break;
+                }
+                mantissa = mantissa * 10 + u64::from(c - b'0');
+                count += 1;
+                frac += 1;
+                pos += 1;
+            }
+        }
+        if count == 0 || count > 15 {
+            return None;
+        }
+        // Clinger's fast path, as in `parse_number`.
+        let x = mantissa as f64 / POW10[frac];
+        *slot = if neg { -x } else { x };
+        let end = text.get(pos).copied();
+        match (k, end) {
+            (0..=2, Some(b',')) => pos += 1,
+            (3, None) => {}
+            (3, Some(b'\n')) => pos += 1,
+            (3, Some(b'\r')) if text.get(pos + 1) == Some(&b'\n') => pos += 2,
+            _ => return None,
+        }
+    }
+    Some((v, pos))
 }
 
 fn parse_raw_chunk(text: &[u8]) -> RawChunk {
@@ -271,8 +325,23 @@ fn parse_raw_chunk(text: &[u8]) -> RawChunk {
         acc: Vec::with_capacity(text.len() / 48),
         lines: 0,
         error: None,
+        not_increasing: None,
     };
-    for line in text.split(|&b| b == b'\n') {
+    let mut pos = 0;
+    while pos < text.len() {
+        if let Some((v, next)) = fast_row(text, pos) {
+            c.lines += 1;
+            c.t_s.push(v[0]);
+            c.acc.push([v[1], v[2], v[3]]);
+            pos = next;
+            continue;
+        }
+        let end = text[pos..]
+            .iter()
+            .position(|&b| b == b'\n')
+            .map_or(text.len(), |i| pos + i);
+        let line = &text[pos..end];
+        pos = end + 1;
         c.lines += 1;
         let l = line.trim_ascii();
         if l.is_empty() || l[0] == b'#' {
@@ -308,10 +377,7 @@ fn parse_raw_chunk(text: &[u8]) -> RawChunk {
         c.t_s.push(v[0]);
         c.acc.push([v[1], v[2], v[3]]);
     }
-    // A final newline ends the last line; it does not start another.
-    if text.last() == Some(&b'\n') {
-        c.lines -= 1;
-    }
+    c.not_increasing = c.t_s.windows(2).position(|w| w[1] <= w[0]).map(|k| k + 1);
     c
 }
 
@@ -355,14 +421,11 @@ pub fn read_klipper_raw(path: &Path) -> Result<KlipperRaw, DataError> {
             .into());
         }
         // Rows are counted to give the line of a time that does not increase.
-        if let Some(k) = (0..c.t_s.len()).find(|&k| {
-            let prev = if k == 0 {
-                t_s.last().copied()
-            } else {
-                Some(c.t_s[k - 1])
-            };
-            prev.is_some_and(|p| c.t_s[k] <= p)
-        }) {
+        let across = match (t_s.last(), c.t_s.first()) {
+            (Some(p), Some(t)) if t <= p => Some(0),
+            _ => None,
+        };
+        if let Some(k) = across.or(c.not_increasing) {
             return Err(RecordingError::At {
                 file,
                 line: row_line(&text, t_s.len() + k),
@@ -1002,6 +1065,44 @@ mod tests {
         for text in ["", "-", ".", "1.2.3", "abc", "nan", "inf", "1,5"] {
             assert_eq!(parse_number(text.as_bytes()), None, "{text}");
         }
+    }
+
+    #[test]
+    fn one_pass_rows_read_as_the_line_by_line_parser_does() {
+        // Klipper's rows, CRLF, a comment, a blank line, spaces, an exponent, a fifth
+        // field: the fast path takes the plain rows, the rest falls back line by line.
+        let text = "#time,accel_x,accel_y,accel_z\n\
+            1.000000,-12.345678,0.5,9806.650000\r\n\
+            \n\
+            1.000312,+1.0,2.0,3.0\n\
+            # a comment\n\
+            1.000625, 4.0 ,5.0,6.0\n\
+            1.000937,1e1,2.5E-1,-7\n\
+            1.001250,1,2,3,4\n\
+            1.001562,-0.000001,100,-200.125";
+        let c = parse_raw_chunk(text.as_bytes());
+        assert!(c.error.is_none(), "{:?}", c.error);
+        assert_eq!(c.lines, 9);
+        assert_eq!(
+            c.t_s,
+            [1.0, 1.000312, 1.000625, 1.000937, 1.00125, 1.001562]
+        );
+        assert_eq!(
+            c.acc,
+            [
+                [-12.345678, 0.5, 9806.65],
+                [1.0, 2.0, 3.0],
+                [4.0, 5.0, 6.0],
+                [10.0, 0.25, -7.0],
+                [1.0, 2.0, 3.0],
+                [-0.000001, 100.0, -200.125]
+            ]
+        );
+        assert_eq!(c.not_increasing, None);
+        let bad = parse_raw_chunk(b"1.0,1,2,3\n2.0,1,2,3\n1.5,1,2,3\n");
+        assert_eq!(bad.not_increasing, Some(2));
+        let err = parse_raw_chunk(b"1.0,1,2,3\n2.0,1,2\n");
+        assert_eq!(err.error.map(|e| (e.0, e.1)), Some((2, 4)));
     }
 
     #[test]

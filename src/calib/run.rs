@@ -480,8 +480,16 @@ fn identify(
             "axis {name}: the measured response does not follow the command (coherence below 0.5 everywhere the command excites, {lo:.0}–{hi:.0} Hz): a recording of another axis, or of no motion?"
         )));
     };
-    let mut fit = fit::fit_axis(&d, f0, z0, prep.retime)
-        .map_err(|e| RunError::Unidentifiable(format!("axis {name}: {e}")))?;
+    let (kf, kp) = match prep.psd {
+        Some(p) => p,
+        None => spectrum::klipper_psd(&d.meas, 1.0 / d.ts_s),
+    };
+    // Klipper's shaper pick needs only the spectrum: it runs beside the fit.
+    let (fit, klipper_shaper) = rayon::join(
+        || fit::fit_axis(&d, f0, z0, prep.retime),
+        || super::autotune::klipper_pick(&kf, &kp),
+    );
+    let mut fit = fit.map_err(|e| RunError::Unidentifiable(format!("axis {name}: {e}")))?;
     // The offset's objective repeats every period of the mode: if the fitted model's
     // phase still disagrees with the measured response's by over 1/20 period, the fit
     // started in a neighbouring valley; it is fitted again from the phase's offset and
@@ -565,13 +573,8 @@ fn identify(
             }
         })
         .collect();
-    let (kf, kp) = match prep.psd {
-        Some(p) => p,
-        None => spectrum::klipper_psd(&d.meas, 1.0 / d.ts_s),
-    };
     let kpeak = spectrum::peak(&kf, &kp, 5.0, 200.0);
     let half = kpeak.and_then(|(_, _, i)| spectrum::half_power_damping(&kf, &kp, i));
-    let klipper_shaper = super::autotune::klipper_pick(&kf, &kp);
     let psd = kf
         .iter()
         .zip(&kp)
