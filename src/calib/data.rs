@@ -840,31 +840,48 @@ pub fn klipper_test_pieces(p: &KlipperTest) -> Vec<(f64, f64)> {
 
 /// Samples a piecewise-constant acceleration program (starting at rest at 0 at t = 0):
 /// positions (mm) at `t_first + k·ts`, k < n (rest before the start and after the end).
+/// `pieces[j]` = (end time of piece j, its acceleration). The state at each piece's
+/// start is accumulated once, in order; the samples are then independent and filled in
+/// parallel blocks (the same values as one sequential walk).
 pub fn sample_pieces(pieces: &[(f64, f64)], t_first: f64, ts: f64, n: usize) -> Vec<f64> {
-    let mut out = Vec::with_capacity(n);
-    let (mut j, mut t_j, mut x_j, mut v_j) = (0usize, 0.0f64, 0.0f64, 0.0f64);
-    for k in 0..n {
-        let t = t_first + k as f64 * ts;
-        if t <= 0.0 {
-            out.push(0.0);
-            continue;
-        }
-        while j < pieces.len() && pieces[j].0 <= t {
-            let dt = pieces[j].0 - t_j;
-            let a = pieces[j].1;
-            x_j += v_j * dt + 0.5 * a * dt * dt;
-            v_j += a * dt;
-            t_j = pieces[j].0;
-            j += 1;
-        }
-        let (a, v) = if j < pieces.len() {
-            (pieces[j].1, v_j)
-        } else {
-            (0.0, 0.0)
-        };
-        let dt = t - t_j;
-        out.push(x_j + v * dt + 0.5 * a * dt * dt);
+    use rayon::prelude::*;
+    // (t_j, x_j, v_j) at the start of piece j; the last entry is the end of the program.
+    let mut starts = Vec::with_capacity(pieces.len() + 1);
+    let (mut t_j, mut x_j, mut v_j) = (0.0f64, 0.0f64, 0.0f64);
+    starts.push((t_j, x_j, v_j));
+    for &(end, a) in pieces {
+        let dt = end - t_j;
+        x_j += v_j * dt + 0.5 * a * dt * dt;
+        v_j += a * dt;
+        t_j = end;
+        starts.push((t_j, x_j, v_j));
     }
+    const BLOCK: usize = 1 << 14;
+    let mut out = vec![0.0; n];
+    out.par_chunks_mut(BLOCK).enumerate().for_each(|(b, chunk)| {
+        let k0 = b * BLOCK;
+        let t_at = |k: usize| t_first + k as f64 * ts;
+        // Pieces that end at or before the block's first instant are behind it.
+        let mut j = pieces.partition_point(|p| p.0 <= t_at(k0));
+        for (i, o) in chunk.iter_mut().enumerate() {
+            let t = t_at(k0 + i);
+            if t <= 0.0 {
+                *o = 0.0;
+                continue;
+            }
+            while j < pieces.len() && pieces[j].0 <= t {
+                j += 1;
+            }
+            let (t_s, x_s, v_s) = starts[j];
+            let (a, v) = if j < pieces.len() {
+                (pieces[j].1, v_s)
+            } else {
+                (0.0, 0.0)
+            };
+            let dt = t - t_s;
+            *o = x_s + v * dt + 0.5 * a * dt * dt;
+        }
+    });
     out
 }
 
@@ -892,6 +909,23 @@ pub fn shift(cmd: &[f64], lag_samples: f64, n: usize) -> Vec<f64> {
         .collect()
 }
 
+/// Σ a·b over the shorter length, in four interleaved sums (one running sum waits on
+/// each addition's latency; four keep the adder busy).
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut s = [0.0f64; 4];
+    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for k in 0..4 {
+            s[k] += x[k] * y[k];
+        }
+    }
+    let tail: f64 = ra.iter().zip(rb).map(|(x, y)| x * y).sum();
+    (s[0] + s[1]) + (s[2] + s[3]) + tail
+}
+
 /// Sums of consecutive blocks of `d` samples.
 fn block_sums(v: &[f64], d: usize) -> Vec<f64> {
     v.chunks(d).map(|c| c.iter().sum()).collect()
@@ -912,11 +946,7 @@ pub fn best_lag(model: &[f64], meas: &[f64], max_lag: i64) -> Option<(f64, f64)>
             ((-l) as usize, 0)
         };
         let len = model.len().min(meas.len()).saturating_sub(a.max(b));
-        model[a..a + len]
-            .iter()
-            .zip(&meas[b..b + len])
-            .map(|(x, y)| x * y)
-            .sum()
+        dot(&model[a..a + len], &meas[b..b + len])
     };
     let corr = |l: i64| corr_of(model, &centred, l);
     let largest = |range: std::ops::RangeInclusive<i64>, c: &dyn Fn(i64) -> f64| {

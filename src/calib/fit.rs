@@ -22,6 +22,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use nalgebra::{Cholesky, Matrix3, SMatrix, SVector, Vector3, U3};
+use rayon::prelude::*;
 
 use super::spectrum::{hann, welch, CrossSpectra};
 use crate::model::DiscreteAxis;
@@ -195,8 +196,7 @@ fn responses(
     let inv_ts = 1.0 / d.ts_s;
     let acc = d.channel == Channel::Acc;
     let phi_s = phi_sign_mm_s2;
-    r.u.clear();
-    r.f.clear();
+    // Every sample is written below: only the length needs setting.
     r.u.resize(n, 0.0);
     r.f.resize(n, 0.0);
     let (out_u, out_f) = (&mut r.u[..n], &mut r.f[..n]);
@@ -299,7 +299,6 @@ fn linear_response(d: &AxisData, cmd_mm: &[f64], omega: f64, zeta: f64, out: &mu
     let u = cmd_mm;
     let n = u.len();
     let inv_ts = 1.0 / d.ts_s;
-    out.clear();
     out.resize(n, 0.0);
     let out = &mut out[..n];
     let (mut y, mut v) = (u[0], 0.0f64);
@@ -318,6 +317,9 @@ fn linear_response(d: &AxisData, cmd_mm: &[f64], omega: f64, zeta: f64, out: &mu
         }
     }
 }
+
+/// The fused pass over the samples runs in this many blocks (in parallel).
+const FUSED_BLOCKS: usize = 8;
 
 /// Velocities within this of zero (mm/s) count as rest.
 const SIGN_EPS: f64 = 1e-9;
@@ -372,19 +374,33 @@ fn sign(v: f64) -> f64 {
 fn project(meas: &[f64], ru: &[f64], rf: &[f64]) -> (Vector3<f64>, f64, Option<Cholesky<f64, U3>>) {
     let n = meas.len();
     let (ru, rf) = (&ru[..n], &rf[..n]);
-    let (mut suu, mut suf, mut sff, mut su, mut sf) = (0.0, 0.0, 0.0, 0.0, 0.0);
-    let (mut sum, mut sfm, mut sm) = (0.0, 0.0, 0.0);
-    for i in 0..n {
-        let (x, w, m) = (ru[i], rf[i], meas[i]);
-        suu += x * x;
-        suf += x * w;
-        sff += w * w;
-        su += x;
-        sf += w;
-        sum += x * m;
-        sfm += w * m;
-        sm += m;
+    let block = n.div_ceil(FUSED_BLOCKS).max(1);
+    // Fixed blocks in parallel, their sums added in order (the same on any thread count).
+    let sums: Vec<[f64; 8]> = (0..n.div_ceil(block))
+        .into_par_iter()
+        .map(|b| {
+            let mut s = [0.0f64; 8];
+            for i in b * block..((b + 1) * block).min(n) {
+                let (x, w, m) = (ru[i], rf[i], meas[i]);
+                s[0] += x * x;
+                s[1] += x * w;
+                s[2] += w * w;
+                s[3] += x;
+                s[4] += w;
+                s[5] += x * m;
+                s[6] += w * m;
+                s[7] += m;
+            }
+            s
+        })
+        .collect();
+    let mut t = [0.0f64; 8];
+    for s in &sums {
+        for (a, x) in t.iter_mut().zip(s) {
+            *a += x;
+        }
     }
+    let [suu, suf, sff, su, sf, sum, sfm, sm] = t;
     let a = Matrix3::new(suu, suf, su, suf, sff, sf, su, sf, n as f64);
     let Some(ch) = a.cholesky() else {
         return (Vector3::zeros(), f64::INFINITY, None);
@@ -392,11 +408,20 @@ fn project(meas: &[f64], ru: &[f64], rf: &[f64]) -> (Vector3<f64>, f64, Option<C
     let theta = ch.solve(&Vector3::new(sum, sfm, sm));
     // Summed explicitly: eᵀe = mᵀm − θᵀXᵀm loses the digits that decide steps near the
     // optimum when the fit explains nearly all of the variance.
-    let mut rss = 0.0;
-    for i in 0..n {
-        let e = meas[i] - theta[0] * ru[i] - theta[1] * rf[i] - theta[2];
-        rss += e * e;
-    }
+    let rss: f64 = (0..n.div_ceil(block))
+        .into_par_iter()
+        .map(|b| {
+            let mut s = [0.0f64; 4];
+            let range = b * block..((b + 1) * block).min(n);
+            for (j, i) in range.enumerate() {
+                let e = meas[i] - theta[0] * ru[i] - theta[1] * rf[i] - theta[2];
+                s[j % 4] += e * e;
+            }
+            (s[0] + s[1]) + (s[2] + s[3])
+        })
+        .collect::<Vec<f64>>()
+        .iter()
+        .sum();
     (theta, rss, Some(ch))
 }
 
@@ -572,39 +597,63 @@ pub fn fit_axis(
         let model = |i: usize| theta[0] * r.u[i] + theta[1] * r.f[i] + theta[2];
         let inv_2ts = 0.5 / d.ts_s;
         // Scalar sums (the compiler keeps them in registers): JᵀJ's upper triangle, Jᵀe,
-        // and Xᵀj for the three columns (Xᵀe is zero at the projection's solution).
+        // and Xᵀj for the three columns (Xᵀe is zero at the projection's solution); over
+        // fixed blocks in parallel, added in block order (the same sums on any number
+        // of threads).
+        let (ru, rf, au, bu) = (&r.u[..n], &r.f[..n], &sa.u[..n], &sb.u[..n]);
+        let block = n.div_ceil(FUSED_BLOCKS);
+        let [held0, held1] = &mut held;
+        let partial: Vec<[f64; 18]> = held0
+            .par_chunks_mut(block)
+            .zip(held1.par_chunks_mut(block))
+            .zip(offset_col.par_chunks_mut(block))
+            .enumerate()
+            .map(|(b, ((h0, h1), oc))| {
+                let i0 = b * block;
+                let mut acc = [0.0f64; 18];
+                let at = |i: usize| if i < n { model(i) } else { model(n - 1) };
+                let mut m_prev = if i0 == 0 { model(0) } else { model(i0 - 1) };
+                let mut m_here = model(i0);
+                for k in 0..h0.len() {
+                    let i = i0 + k;
+                    let m_next = if i + 1 < n { at(i + 1) } else { m_here };
+                    let (u_i, f_i) = (ru[i], rf[i]);
+                    let ja = (tha[0] * au[i] + tha[1] * f_i + tha[2] - m_here) / h;
+                    let jb = (thb[0] * bu[i] + thb[1] * f_i + thb[2] - m_here) / h;
+                    h0[k] = theta[0] * (au[i] - u_i) / h;
+                    h1[k] = theta[0] * (bu[i] - u_i) / h;
+                    let slope = if i == 0 || i + 1 == n { 2.0 } else { 1.0 };
+                    let jo = -(m_next - m_prev) * inv_2ts * slope;
+                    oc[k] = jo;
+                    let e = d.meas[i] - m_here;
+                    acc[0] += ja * ja;
+                    acc[1] += ja * jb;
+                    acc[2] += ja * jo;
+                    acc[3] += jb * jb;
+                    acc[4] += jb * jo;
+                    acc[5] += jo * jo;
+                    acc[6] += ja * e;
+                    acc[7] += jb * e;
+                    acc[8] += jo * e;
+                    acc[9] += u_i * ja;
+                    acc[10] += f_i * ja;
+                    acc[11] += ja;
+                    acc[12] += u_i * jb;
+                    acc[13] += f_i * jb;
+                    acc[14] += jb;
+                    acc[15] += u_i * jo;
+                    acc[16] += f_i * jo;
+                    acc[17] += jo;
+                    (m_prev, m_here) = (m_here, m_next);
+                }
+                acc
+            })
+            .collect();
         let mut acc = [0.0f64; 18];
-        let (mut m_prev, mut m_here) = (model(0), model(0));
-        for i in 0..n {
-            let m_next = if i + 1 < n { model(i + 1) } else { m_here };
-            let (u_i, f_i) = (r.u[i], r.f[i]);
-            let ja = (tha[0] * sa.u[i] + tha[1] * f_i + tha[2] - m_here) / h;
-            let jb = (thb[0] * sb.u[i] + thb[1] * f_i + thb[2] - m_here) / h;
-            held[0][i] = theta[0] * (sa.u[i] - u_i) / h;
-            held[1][i] = theta[0] * (sb.u[i] - u_i) / h;
-            let slope = if i == 0 || i + 1 == n { 2.0 } else { 1.0 };
-            let jo = -(m_next - m_prev) * inv_2ts * slope;
-            offset_col[i] = jo;
-            let e = d.meas[i] - m_here;
-            acc[0] += ja * ja;
-            acc[1] += ja * jb;
-            acc[2] += ja * jo;
-            acc[3] += jb * jb;
-            acc[4] += jb * jo;
-            acc[5] += jo * jo;
-            acc[6] += ja * e;
-            acc[7] += jb * e;
-            acc[8] += jo * e;
-            acc[9] += u_i * ja;
-            acc[10] += f_i * ja;
-            acc[11] += ja;
-            acc[12] += u_i * jb;
-            acc[13] += f_i * jb;
-            acc[14] += jb;
-            acc[15] += u_i * jo;
-            acc[16] += f_i * jo;
-            acc[17] += jo;
-            (m_prev, m_here) = (m_here, m_next);
+        for p in &partial {
+            for (a, x) in acc.iter_mut().zip(p) {
+                *a += x;
+            }
         }
         let mut jtj = Matrix3::new(
             acc[0], acc[1], acc[2], acc[1], acc[3], acc[4], acc[2], acc[4], acc[5],

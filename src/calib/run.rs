@@ -416,19 +416,21 @@ fn phase_delay_s(s: &CrossSpectra, f_n: f64, zeta: f64) -> f64 {
             .map(|&(w, r, c)| c * (1.0 - (r + w * delta).cos()))
             .sum()
     };
-    // Coarse scan over ±20 ms, then finer around the best.
+    // Coarse scan over ±20 ms in 0.1 ms steps, then ten times finer around the best,
+    // down to 0.1 ns.
     let mut best = (0.0, cost(0.0));
-    let mut span = 0.02;
-    for _ in 0..4 {
+    let (mut span, mut points) = (0.02, 200);
+    while span > 1e-9 {
         let centre = best.0;
-        for k in -200..=200 {
-            let delta = centre + span * k as f64 / 200.0;
+        for k in -points..=points {
+            let delta = centre + span * k as f64 / points as f64;
             let c = cost(delta);
             if c < best.1 {
                 best = (delta, c);
             }
         }
-        span /= 50.0;
+        span *= 2.0 / points as f64;
+        points = 10;
     }
     best.0
 }
@@ -494,13 +496,17 @@ fn identify(
     // phase still disagrees with the measured response's by over 1/20 period, the fit
     // started in a neighbouring valley; it is fitted again from the phase's offset and
     // the better fit kept.
+    // (H1 of a command delayed by δ more is H1·e^{jωδ}: the spectra need not be computed
+    // again.)
     if let Some(rt) = prep.retime {
-        let mut d1 = d.clone();
-        d1.cmd_mm = rt(fit.clock_offset_s);
-        let s1 = fit::frequency_response(&d1);
-        let delta = phase_delay_s(&s1, fit.frequency_hz, fit.damping_ratio);
+        let delta = phase_delay_s(
+            &s.delayed(fit.clock_offset_s),
+            fit.frequency_hz,
+            fit.damping_ratio,
+        );
         if delta.abs() > 0.05 / fit.frequency_hz {
             let base = fit.clock_offset_s + delta;
+            let mut d1 = d.clone();
             d1.cmd_mm = rt(base);
             let rt2 = |x: f64| rt(base + x);
             if let Ok(mut f2) = fit::fit_axis(&d1, fit.frequency_hz, fit.damping_ratio, Some(&rt2))
@@ -520,7 +526,7 @@ fn identify(
         clock.offset_s += offset;
     }
     clock.offset_se_s = fit.clock_offset_se_s;
-    let turn = |i: usize| Complex64::from_polar(1.0, std::f64::consts::TAU * s.freq_hz[i] * offset);
+    let s = s.delayed(offset);
     let f = fit.frequency_hz;
     // The resonance must lie where the command excites the axis, with a margin of a few
     // half-power bandwidths, or the sweep did not reach it.
@@ -561,7 +567,7 @@ fn identify(
     let frequency_response = (0..s.freq_hz.len())
         .filter(|&i| s.freq_hz[i] >= lo && s.freq_hz[i] <= f_top)
         .map(|i| {
-            let h = s.h1(i) * turn(i);
+            let h = s.h1(i);
             let hm = model_h(s.freq_hz[i], f, fit.damping_ratio, fit.sensor_gain);
             FrfPoint {
                 frequency_hz: s.freq_hz[i],

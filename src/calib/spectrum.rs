@@ -23,6 +23,16 @@ impl CrossSpectra {
         self.sxy[i] / self.sxx[i].max(f64::MIN_POSITIVE)
     }
 
+    /// The spectra of the same data with the input delayed by `delay_s` more: the cross
+    /// spectrum turned by e^{jωδ} (so H1 too; the power spectra and the coherence stay).
+    pub fn delayed(&self, delay_s: f64) -> CrossSpectra {
+        let mut s = self.clone();
+        for (x, f) in s.sxy.iter_mut().zip(&s.freq_hz) {
+            *x *= Complex64::from_polar(1.0, std::f64::consts::TAU * f * delay_s);
+        }
+        s
+    }
+
     /// Magnitude-squared coherence at bin `i`, in [0, 1].
     pub fn coherence(&self, i: usize) -> f64 {
         let d = self.sxx[i] * self.syy[i];
@@ -72,39 +82,64 @@ pub fn kaiser(n: usize, beta: f64) -> Vec<f64> {
 /// Welch's cross-spectral estimate: segments of `nseg` samples overlapping by half, each
 /// with its mean removed and `window` applied. One-sided, scaled as a density.
 pub fn welch(x: &[f64], y: &[f64], fs_hz: f64, nseg: usize, window: &[f64]) -> CrossSpectra {
+    use rayon::prelude::*;
     let n = x.len().min(y.len());
     if nseg < 4 || n < nseg {
         return CrossSpectra::default();
     }
     let step = nseg / 2;
-    let mut planner = FftPlanner::<f64>::new();
-    let fft = planner.plan_fft_forward(nseg);
+    let fft = FftPlanner::<f64>::new().plan_fft_forward(nseg);
     let bins = nseg / 2 + 1;
-    let mut sxx = vec![0.0; bins];
-    let mut syy = vec![0.0; bins];
-    let mut sxy = vec![Complex64::new(0.0, 0.0); bins];
-    let mut bx = vec![Complex64::new(0.0, 0.0); nseg];
-    let mut by = vec![Complex64::new(0.0, 0.0); nseg];
-    let mut scratch = vec![Complex64::new(0.0, 0.0); fft.get_inplace_scratch_len()];
-    let mut count = 0usize;
-    let mut start = 0;
-    while start + nseg <= n {
-        let (sx, sy) = (&x[start..start + nseg], &y[start..start + nseg]);
-        let mx = sx.iter().sum::<f64>() / nseg as f64;
-        let my = sy.iter().sum::<f64>() / nseg as f64;
-        for i in 0..nseg {
-            bx[i] = Complex64::new((sx[i] - mx) * window[i], 0.0);
-            by[i] = Complex64::new((sy[i] - my) * window[i], 0.0);
+    let count = (n - nseg) / step + 1;
+    // Sums over a run of segments: (Σ|X|², Σ|Y|², Σ conj(X)·Y) per bin.
+    type Sums = (Vec<f64>, Vec<f64>, Vec<Complex64>);
+    let segments = |range: std::ops::Range<usize>| -> Sums {
+        let mut sxx = vec![0.0; bins];
+        let mut syy = vec![0.0; bins];
+        let mut sxy = vec![Complex64::new(0.0, 0.0); bins];
+        let mut z = vec![Complex64::new(0.0, 0.0); nseg];
+        let mut scratch = vec![Complex64::new(0.0, 0.0); fft.get_inplace_scratch_len()];
+        for j in range {
+            let start = j * step;
+            let (sx, sy) = (&x[start..start + nseg], &y[start..start + nseg]);
+            let mx = sx.iter().sum::<f64>() / nseg as f64;
+            let my = sy.iter().sum::<f64>() / nseg as f64;
+            // Both real signals in one complex transform, z = x + j·y:
+            // X[k] = (Z[k] + conj Z[N−k]) / 2, Y[k] = (Z[k] − conj Z[N−k]) / 2j.
+            for i in 0..nseg {
+                z[i] = Complex64::new((sx[i] - mx) * window[i], (sy[i] - my) * window[i]);
+            }
+            fft.process_with_scratch(&mut z, &mut scratch);
+            for k in 0..bins {
+                let (a, b) = (z[k], z[(nseg - k) % nseg].conj());
+                let xk = (a + b) * 0.5;
+                let yk = (a - b) * Complex64::new(0.0, -0.5);
+                sxx[k] += xk.norm_sqr();
+                syy[k] += yk.norm_sqr();
+                sxy[k] += xk.conj() * yk;
+            }
         }
-        fft.process_with_scratch(&mut bx, &mut scratch);
-        fft.process_with_scratch(&mut by, &mut scratch);
+        (sxx, syy, sxy)
+    };
+    // Fixed runs of segments in parallel, added in order (the same sums on any number of
+    // threads).
+    const RUNS: usize = 8;
+    let per = count.div_ceil(RUNS);
+    let parts: Vec<Sums> = (0..count.div_ceil(per))
+        .into_par_iter()
+        .map(|r| segments(r * per..((r + 1) * per).min(count)))
+        .collect();
+    let (mut sxx, mut syy, mut sxy) = (
+        vec![0.0; bins],
+        vec![0.0; bins],
+        vec![Complex64::new(0.0, 0.0); bins],
+    );
+    for (px, py, pxy) in &parts {
         for k in 0..bins {
-            sxx[k] += bx[k].norm_sqr();
-            syy[k] += by[k].norm_sqr();
-            sxy[k] += bx[k].conj() * by[k];
+            sxx[k] += px[k];
+            syy[k] += py[k];
+            sxy[k] += pxy[k];
         }
-        count += 1;
-        start += step;
     }
     let wsum: f64 = window.iter().map(|w| w * w).sum();
     let scale = 1.0 / (wsum * fs_hz * count as f64);
@@ -200,6 +235,59 @@ mod tests {
         // A signal against itself: H1 = 1, coherence 1.
         let i = s.freq_hz.iter().position(|&f| f >= 50.0).unwrap();
         assert!((s.h1(i).re - 1.0).abs() < 1e-9 && s.coherence(i) > 0.999);
+    }
+
+    #[test]
+    fn packed_transform_gives_each_signals_own_spectra() {
+        // Two different real signals through one complex FFT per segment, against one
+        // FFT per signal (the definition).
+        let n = 5000;
+        let x: Vec<f64> = (0..n)
+            .map(|i| ((i * 7919) % 1000) as f64 / 500.0 - 1.0 + (i as f64 * 0.05).sin())
+            .collect();
+        let y: Vec<f64> = (0..n)
+            .map(|i| 0.3 * x[(i + n - 3) % n] + (i as f64 * 0.011).cos() + 2.0)
+            .collect();
+        let nseg = 256;
+        let w = hann(nseg);
+        let s = welch(&x, &y, 1000.0, nseg, &w);
+        let fft = FftPlanner::<f64>::new().plan_fft_forward(nseg);
+        let spectrum = |v: &[f64]| -> Vec<Complex64> {
+            let m = v.iter().sum::<f64>() / nseg as f64;
+            let mut b: Vec<Complex64> = v
+                .iter()
+                .zip(&w)
+                .map(|(a, w)| Complex64::new((a - m) * w, 0.0))
+                .collect();
+            fft.process(&mut b);
+            b
+        };
+        let bins = nseg / 2 + 1;
+        let (mut sxx, mut syy) = (vec![0.0; bins], vec![0.0; bins]);
+        let mut sxy = vec![Complex64::new(0.0, 0.0); bins];
+        let mut count = 0;
+        let mut start = 0;
+        while start + nseg <= n {
+            let (bx, by) = (spectrum(&x[start..start + nseg]), spectrum(&y[start..start + nseg]));
+            for k in 0..bins {
+                sxx[k] += bx[k].norm_sqr();
+                syy[k] += by[k].norm_sqr();
+                sxy[k] += bx[k].conj() * by[k];
+            }
+            count += 1;
+            start += nseg / 2;
+        }
+        assert_eq!(count, (n - nseg) / (nseg / 2) + 1);
+        let scale = |k: usize| {
+            let one_sided = if k == 0 || k == bins - 1 { 1.0 } else { 2.0 };
+            one_sided / (w.iter().map(|w| w * w).sum::<f64>() * 1000.0 * count as f64)
+        };
+        let big = sxx.iter().chain(&syy).fold(0.0f64, |m, v| m.max(*v)) * scale(1);
+        for k in 0..bins {
+            assert!((s.sxx[k] - sxx[k] * scale(k)).abs() < 1e-12 * big, "{k}");
+            assert!((s.syy[k] - syy[k] * scale(k)).abs() < 1e-12 * big, "{k}");
+            assert!((s.sxy[k] - sxy[k] * scale(k)).norm() < 1e-12 * big, "{k}");
+        }
     }
 
     #[test]
