@@ -156,6 +156,11 @@ fn fit_shaper(kind: ShaperKind, min_freq: f64, f0: f64, df: f64, psd: &[f64]) ->
     let all: f64 = psd.iter().map(|p| (p - threshold).max(0.0)).sum();
     let mut results = Vec::new();
     let steps = ((MAX_SHAPER_FREQ_HZ - min_freq) / 0.2).ceil() as usize;
+    // A bin whose power is at most the threshold adds nothing (V ≤ 1): only the bins
+    // from the first to the last above it are evaluated.
+    let lo = psd.iter().position(|&p| p > threshold).unwrap_or(0);
+    let hi = psd.iter().rposition(|&p| p > threshold).map_or(0, |i| i + 1);
+    let (psd, f_lo) = (&psd[lo..hi.max(lo)], f0 + lo as f64 * df);
     let mut vals = vec![0.0; psd.len()];
     // Klipper goes from the highest test frequency down.
     for k in (0..steps).rev() {
@@ -166,7 +171,7 @@ fn fit_shaper(kind: ShaperKind, min_freq: f64, f0: f64, df: f64, psd: &[f64]) ->
         let mut vibrations = 0.0f64;
         for &zeta in &TEST_DAMPING_RATIOS {
             vals.iter_mut().for_each(|v| *v = 0.0);
-            residual_sq_max_into(&s, zeta, f0, df, &mut vals);
+            residual_sq_max_into(&s, zeta, f_lo, df, &mut vals);
             let remaining: f64 = vals
                 .iter()
                 .zip(psd)
@@ -180,7 +185,8 @@ fn fit_shaper(kind: ShaperKind, min_freq: f64, f0: f64, df: f64, psd: &[f64]) ->
             frequency_hz: f,
             vibrations_pct: 100.0 * vibrations,
             smoothing_mm: sm,
-            max_accel_mm_s2: max_accel(&s),
+            // The choice does not depend on it: found for the chosen ones only.
+            max_accel_mm_s2: f64::NAN,
             score: sm * (vibrations.powf(1.5) + 0.2 * vibrations + 0.01),
         });
     }
@@ -252,6 +258,15 @@ pub fn klipper_pick(freq_hz: &[f64], psd: &[f64]) -> Option<Autotune> {
         {
             recommended = s.clone();
         }
+    }
+    for c in shapers.iter_mut().chain(std::iter::once(&mut recommended)) {
+        let kind = AUTOTUNE
+            .iter()
+            .map(|a| a.0)
+            .find(|k| k.name() == c.shaper)
+            .expect("an auto-tuned shaper");
+        c.max_accel_mm_s2 = InputShaper::design(kind, c.frequency_hz, DESIGN_DAMPING_RATIO)
+            .map_or(0.0, |s| max_accel(&s));
     }
     Some(Autotune {
         recommended,

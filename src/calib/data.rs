@@ -482,30 +482,46 @@ pub struct Orientation {
     pub axis_variance_pct: f64,
 }
 
-/// The three sensor channels of a raw file resampled onto its uniform clock (one walk,
-/// as `resample`), checked for clipping.
+/// The three sensor channels of a raw file resampled onto its uniform clock (linear
+/// interpolation, as `resample`; blocks of samples in parallel, each finding its place in
+/// the file's times once), checked for clipping.
 fn uniform_channels(raw: &KlipperRaw) -> Result<([Vec<f64>; 3], ClockInfo), DataError> {
+    use rayon::prelude::*;
     let (t0, ts, n, jitter) = clock(&raw.t_s);
     let (t, a) = (&raw.t_s, &raw.acc);
-    let mut ch = [
-        Vec::with_capacity(n),
-        Vec::with_capacity(n),
-        Vec::with_capacity(n),
-    ];
-    let mut j = 0;
-    for k in 0..n {
-        let tk = t0 + k as f64 * ts;
-        while j + 2 < t.len() && t[j + 1] < tk {
-            j += 1;
-        }
-        let f = ((tk - t[j]) / (t[j + 1] - t[j])).clamp(0.0, 1.0);
-        for (c, out) in ch.iter_mut().enumerate() {
-            out.push(a[j][c] + (a[j + 1][c] - a[j][c]) * f);
-        }
+    const BLOCK: usize = 1 << 14;
+    let mut ch = [vec![0.0; n], vec![0.0; n], vec![0.0; n]];
+    {
+        let [cx, cy, cz] = &mut ch;
+        cx.par_chunks_mut(BLOCK)
+            .zip(cy.par_chunks_mut(BLOCK))
+            .zip(cz.par_chunks_mut(BLOCK))
+            .enumerate()
+            .for_each(|(b, ((ox, oy), oz))| {
+                let k0 = b * BLOCK;
+                let t_at = |k: usize| t0 + k as f64 * ts;
+                // The sample before the block's first instant (the walk below moves on).
+                let mut j = t
+                    .partition_point(|&x| x < t_at(k0))
+                    .saturating_sub(1)
+                    .min(t.len() - 2);
+                for i in 0..ox.len() {
+                    let tk = t_at(k0 + i);
+                    while j + 2 < t.len() && t[j + 1] < tk {
+                        j += 1;
+                    }
+                    let f = ((tk - t[j]) / (t[j + 1] - t[j])).clamp(0.0, 1.0);
+                    let (lo, hi) = (a[j], a[j + 1]);
+                    ox[i] = lo[0] + (hi[0] - lo[0]) * f;
+                    oy[i] = lo[1] + (hi[1] - lo[1]) * f;
+                    oz[i] = lo[2] + (hi[2] - lo[2]) * f;
+                }
+            });
     }
-    for (k, c) in ch.iter().enumerate() {
-        check_clipping(&format!("accel_{}", ["x", "y", "z"][k]), c)?;
-    }
+    ch.par_iter()
+        .enumerate()
+        .map(|(k, c)| check_clipping(&format!("accel_{}", ["x", "y", "z"][k]), c))
+        .collect::<Result<Vec<()>, DataError>>()?;
     Ok((
         ch,
         ClockInfo {
@@ -1024,24 +1040,36 @@ pub fn correlation_lag(signal: &[f64], meas: &[f64], ts: f64) -> Option<(f64, f6
     use rustfft::FftPlanner;
     let dec = ((1.0 / ts / 400.0).floor() as usize).max(1);
     let mean_s = signal.iter().sum::<f64>() / signal.len().max(1) as f64;
-    let signal_c: Vec<f64> = signal.iter().map(|x| x - mean_s).collect();
     let mean_m = meas.iter().sum::<f64>() / meas.len() as f64;
-    let meas_c: Vec<f64> = meas.iter().map(|m| m - mean_m).collect();
-    let (acc, mdec) = (block_sums(&signal_c, dec), block_sums(&meas_c, dec));
+    let centred_sums = |v: &[f64], mean: f64| -> Vec<f64> {
+        v.chunks(dec)
+            .map(|c| c.iter().sum::<f64>() - mean * c.len() as f64)
+            .collect()
+    };
+    let (acc, mdec) = (centred_sums(signal, mean_s), centred_sums(meas, mean_m));
     let n = mdec.len();
     let len = (n + acc.len()).next_power_of_two();
-    let mut a: Vec<Complex64> = (0..len)
-        .map(|i| Complex64::new(if i < n { mdec[i] } else { 0.0 }, 0.0))
-        .collect();
-    let mut b: Vec<Complex64> = (0..len)
-        .map(|i| Complex64::new(if i < acc.len() { acc[i] } else { 0.0 }, 0.0))
+    // Both real sequences in one complex transform, z = meas + j·acc, separated per bin
+    // (M[k] = (Z[k] + conj Z[−k]) / 2, A[k] = (Z[k] − conj Z[−k]) / 2j); the
+    // cross-correlation is the inverse transform of M·conj(A).
+    let mut z: Vec<Complex64> = (0..len)
+        .map(|i| {
+            Complex64::new(
+                if i < n { mdec[i] } else { 0.0 },
+                if i < acc.len() { acc[i] } else { 0.0 },
+            )
+        })
         .collect();
     let mut planner = FftPlanner::<f64>::new();
-    planner.plan_fft_forward(len).process(&mut a);
-    planner.plan_fft_forward(len).process(&mut b);
-    for (x, y) in a.iter_mut().zip(&b) {
-        *x *= y.conj();
-    }
+    planner.plan_fft_forward(len).process(&mut z);
+    let mut a: Vec<Complex64> = (0..len)
+        .map(|k| {
+            let (zk, zc) = (z[k], z[(len - k) % len].conj());
+            let m = (zk + zc) * 0.5;
+            let s = (zk - zc) * Complex64::new(0.0, -0.5);
+            m * s.conj()
+        })
+        .collect();
     planner.plan_fft_inverse(len).process(&mut a);
     // corr[L] = Σ meas[i + L]·acc[i]: the command starts L blocks into the recording.
     let max_lag = n.saturating_sub(1);

@@ -109,6 +109,7 @@ pub enum FitError {
 /// One sample interval of the unit-mass axis at (ω, ζ) under first-order hold, as scalars
 /// (the recursions are a few multiply-adds per sample): state transition Φ = [p00 p01;
 /// p10 p11], the command's Γ0 = (a0, a1) and its slope's Γ1 = (b0, b1), c = 2ζω, k = ω².
+#[derive(Clone, Copy)]
 struct Step {
     p00: f64,
     p01: f64,
@@ -168,8 +169,52 @@ struct Responses {
     f: Vec<f64>,
 }
 
+/// What [`respond_range`] needs besides the state: one interval's coefficients and the
+/// command.
+struct Recursion<'a> {
+    s: Step,
+    inv_k: f64,
+    inv_ts: f64,
+    acc: bool,
+    /// The friction per mass that decides the force's sign (0: the linear response's).
+    phi_s: f64,
+    /// Velocity change over one interval from the friction φ_s, and its inverse.
+    b: f64,
+    inv_b: f64,
+    u: &'a [f64],
+}
+
+/// The state at a sample instant: linear and friction responses, and the friction force
+/// over the interval before it (NaN at the first sample).
+#[derive(Debug, Clone, Copy)]
+struct RecState {
+    y: f64,
+    v: f64,
+    yf: f64,
+    vf: f64,
+    w_prev: f64,
+}
+
+impl RecState {
+    /// At rest, in equilibrium with the command `u` (CONTRACTS §1), no friction response.
+    fn at_rest(u: f64) -> RecState {
+        RecState {
+            y: u,
+            v: 0.0,
+            yf: 0.0,
+            vf: 0.0,
+            w_prev: f64::NAN,
+        }
+    }
+}
+
 /// `phi_sign_mm_s2`: the friction per mass whose effect on the velocity decides the
 /// friction force's sign (the previous estimate; 0 = the linear response's velocity).
+///
+/// Long records run in two halves at once: the second starts from rest a warm-up before
+/// its first sample, long enough (40 time constants 1/(ζω)) for the initial state to be
+/// forgotten to rounding, and is kept if its state there agrees with the first half's
+/// end (else it is run again from that end).
 fn responses(
     d: &AxisData,
     cmd_mm: &[f64],
@@ -178,6 +223,67 @@ fn responses(
     phi_sign_mm_s2: f64,
     r: &mut Responses,
 ) {
+    let s = Step::new(omega, zeta, d.ts_s);
+    let inv_k = 1.0 / s.k;
+    let b = phi_sign_mm_s2 * s.a1 * inv_k;
+    let rec = Recursion {
+        inv_k,
+        inv_ts: 1.0 / d.ts_s,
+        acc: d.channel == Channel::Acc,
+        phi_s: phi_sign_mm_s2,
+        b,
+        inv_b: if b != 0.0 { 1.0 / b } else { 0.0 },
+        u: cmd_mm,
+        s,
+    };
+    let u = cmd_mm;
+    let n = u.len();
+    // Every sample is written below: only the length needs setting.
+    r.u.resize(n, 0.0);
+    r.f.resize(n, 0.0);
+    let (out_u, out_f) = (&mut r.u[..n], &mut r.f[..n]);
+    let start = RecState::at_rest(u[0]);
+    let warm = (40.0 / (zeta * omega) / d.ts_s).ceil() as usize;
+    let m = n / 2;
+    if n < 20_000 || warm > m / 2 {
+        respond_range(&rec, start, 0, out_u, out_f);
+        return;
+    }
+    let (ua, ub) = out_u.split_at_mut(m);
+    let (fa, fb) = out_f.split_at_mut(m);
+    let (end_a, guess) = rayon::join(
+        || respond_range(&rec, start, 0, ua, fa),
+        || {
+            let (mut su, mut sf) = (vec![0.0; warm], vec![0.0; warm]);
+            let at_m = respond_range(&rec, RecState::at_rest(u[m - warm]), m - warm, &mut su, &mut sf);
+            respond_range(&rec, at_m, m, &mut *ub, &mut *fb);
+            at_m
+        },
+    );
+    // Agreement to rounding: positions against the command's scale, velocities against
+    // ω times it; the friction responses (per unit force per unit mass) against 1/ω².
+    let scale = u.iter().fold(1.0f64, |a, x| a.max(x.abs()));
+    let tol_y = 1e-11 * scale;
+    let tol_f = 1e-11 * inv_k;
+    let agrees = (end_a.y - guess.y).abs() <= tol_y
+        && (end_a.v - guess.v).abs() <= tol_y * omega
+        && (end_a.yf - guess.yf).abs() <= tol_f
+        && (end_a.vf - guess.vf).abs() <= tol_f * omega
+        && (end_a.w_prev - guess.w_prev).abs() <= 1e-9;
+    if !agrees {
+        respond_range(&rec, end_a, m, ub, fb);
+    }
+}
+
+/// Runs the recursion of [`responses`] from `st` at sample `i0` over `out_u.len()`
+/// samples, writing the two responses; returns the state at the sample after the range.
+fn respond_range(
+    rec: &Recursion,
+    st: RecState,
+    i0: usize,
+    out_u: &mut [f64],
+    out_f: &mut [f64],
+) -> RecState {
     let Step {
         p00,
         p01,
@@ -189,26 +295,21 @@ fn responses(
         b1,
         c,
         k,
-    } = Step::new(omega, zeta, d.ts_s);
-    let inv_k = 1.0 / k;
-    let u = cmd_mm;
+    } = rec.s;
+    let (inv_k, inv_ts, acc, phi_s, b, inv_b, u) = (
+        rec.inv_k, rec.inv_ts, rec.acc, rec.phi_s, rec.b, rec.inv_b, rec.u,
+    );
     let n = u.len();
-    let inv_ts = 1.0 / d.ts_s;
-    let acc = d.channel == Channel::Acc;
-    let phi_s = phi_sign_mm_s2;
-    // Every sample is written below: only the length needs setting.
-    r.u.resize(n, 0.0);
-    r.f.resize(n, 0.0);
-    let (out_u, out_f) = (&mut r.u[..n], &mut r.f[..n]);
-    // Velocity change over one interval per unit friction force (per unit mass).
-    let b_unit = a1 * inv_k;
-    let b = phi_s * b_unit;
-    let inv_b = if b != 0.0 { 1.0 / b } else { 0.0 };
-    // At rest in equilibrium with the first command (CONTRACTS §1).
-    let (mut y, mut v) = (u[0], 0.0f64);
-    let (mut yf, mut vf) = (0.0f64, 0.0f64);
-    let mut w_prev = f64::NAN;
-    for i in 0..n {
+    let len = out_u.len().min(out_f.len());
+    let RecState {
+        mut y,
+        mut v,
+        mut yf,
+        mut vf,
+        mut w_prev,
+    } = st;
+    for j in 0..len {
+        let i = i0 + j;
         let last = i + 1 == n;
         let (y1, v1) = if last {
             (y, v)
@@ -256,11 +357,11 @@ fn responses(
         };
         if acc {
             let ud = command_slope(u, i, inv_ts);
-            out_u[i] = (k * u[i] + c * ud) - (c * v + k * y);
-            out_f[i] = w_here - (c * vf + k * yf);
+            out_u[j] = (k * u[i] + c * ud) - (c * v + k * y);
+            out_f[j] = w_here - (c * vf + k * yf);
         } else {
-            out_u[i] = y;
-            out_f[i] = yf;
+            out_u[j] = y;
+            out_f[j] = yf;
         }
         if !last {
             // A constant force over the interval is the model's constant command w/ω².
@@ -278,6 +379,13 @@ fn responses(
             }
         }
         w_prev = w_int;
+    }
+    RecState {
+        y,
+        v,
+        yf,
+        vf,
+        w_prev,
     }
 }
 
@@ -579,17 +687,25 @@ pub fn fit_axis(
     // Columns of the Jacobian with θ held (for the standard errors).
     let mut held = [vec![0.0; n], vec![0.0; n]];
     let mut offset_col = vec![0.0; n];
+    let mut fd_ready = false;
     for _ in 0..60 {
         iterations += 1;
         let (qa, qb) = ([p[0] + h, p[1], p[2]], [p[0], p[1] + h, p[2]]);
         // The friction response's own change is left out of these differences (it is
         // the friction's share of the signal, a few per cent, times the relative change):
         // the steps stay Gauss–Newton steps to that accuracy, at a quarter of the work.
-        let fd = |q: [f64; 3], out: &mut Vec<f64>| {
-            linear_response(d, &cmd, q[0].exp(), clamp_zeta(q[1]), out);
-            project(&d.meas, out, &r.f).0
-        };
-        let (tha, thb) = rayon::join(|| fd(qa, &mut sa.u), || fd(qb, &mut sb.u));
+        // (Already run beside the previous iteration's re-simulation, if there was one.)
+        if !fd_ready {
+            let fd = |q: [f64; 3], out: &mut Vec<f64>| {
+                linear_response(d, &cmd, q[0].exp(), clamp_zeta(q[1]), out);
+            };
+            rayon::join(|| fd(qa, &mut sa.u), || fd(qb, &mut sb.u));
+        }
+        fd_ready = false;
+        let (tha, thb) = rayon::join(
+            || project(&d.meas, &sa.u, &r.f).0,
+            || project(&d.meas, &sb.u, &r.f).0,
+        );
         // One pass: the model, the Jacobian's columns and their normal equations. The
         // offset's column j = −d(model)/dt enters projected, P⊥j = j − X·c with
         // c = (XᵀX)⁻¹Xᵀj, X the regressors (u, f, 1): its products follow from j's own and
@@ -741,9 +857,22 @@ pub fn fit_axis(
                 break;
             }
         } else {
-            // Re-simulate with the friction found: the objective moves with it.
+            // Re-simulate with the friction found: the objective moves with it. The next
+            // iteration's differences of the command's response (which friction does not
+            // change) run beside it.
             phi_sign = phi_new;
-            (theta, rss, chol) = eval(&cmd, p, phi_sign, &mut r);
+            let (qa, qb) = ([p[0] + h, p[1], p[2]], [p[0], p[1] + h, p[2]]);
+            let ((th, rss_p, ch_p), _) = rayon::join(
+                || eval(&cmd, p, phi_sign, &mut r),
+                || {
+                    rayon::join(
+                        || linear_response(d, &cmd, qa[0].exp(), clamp_zeta(qa[1]), &mut sa.u),
+                        || linear_response(d, &cmd, qb[0].exp(), clamp_zeta(qb[1]), &mut sb.u),
+                    )
+                },
+            );
+            (theta, rss, chol) = (th, rss_p, ch_p);
+            fd_ready = true;
         }
     }
     // Standard errors from the last Jacobian (its point within a negligible step of p).

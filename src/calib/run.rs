@@ -159,6 +159,7 @@ pub fn fit_recording(
             for (a, d) in list {
                 let prep = Prepared {
                     command: "the recording's cmd column".to_string(),
+                    pick_shaper: true,
                     ..Prepared::default()
                 };
                 keep(
@@ -189,6 +190,7 @@ pub fn fit_recording(
                     orientation: Some(log.orientation[a]),
                     command: "the printed G-code's planned motion, on the log's clock".into(),
                     retime: Some(&retime),
+                    pick_shaper: true,
                     ..Prepared::default()
                 };
                 keep(
@@ -238,76 +240,87 @@ pub fn fit_recording(
                         .into(),
                 )
             })?;
-            let meas: Vec<f64> = meas.iter().map(|m| sign * m).collect();
-            let mut orient = orient;
-            if sign < 0.0 {
-                orient.axis_dir = orient.axis_dir.map(|v| -v);
-            }
-            // The command at the measurement's instants for a clock offset.
-            let n_meas = meas.len();
-            let command_at = |lag: f64| -> Vec<f64> {
-                match &pieces {
-                    // Exact samples of the rebuilt motion.
-                    Some(pieces) => data::sample_pieces(pieces, -lag, ts, n_meas),
-                    None => data::shift(&cmd_own, lag / ts, n_meas),
-                }
-            };
-            let mut d = AxisData {
-                ts_s: ts,
-                t0_s: clock.t_start_s,
-                cmd_mm: if pieces.is_some() {
-                    command_at(lag)
-                } else {
-                    cmd
-                },
-                meas,
-                channel: Channel::Acc,
-            };
-            // The correlation of the command's acceleration with the measured one peaks late
-            // by the axis' own delay (up to a quarter period near resonance): correlate the
-            // measurement with the model's response instead, the mode taken from Klipper's
-            // PSD peak and its half-power width.
-            let mut lag = lag;
-            if let Some((fk, _, ik)) = spectrum::peak(&psd.0, &psd.1, 5.0, 200.0) {
-                let zk = spectrum::half_power_damping(&psd.0, &psd.1, ik)
-                    .unwrap_or(0.05)
-                    .clamp(0.01, 0.3);
-                let predicted = fit::model_response(&d, fk, zk);
-                if let Some((delta, sign)) = data::best_lag(&predicted, &d.meas, (0.05 / ts) as i64)
-                {
-                    lag += delta * ts;
-                    d.cmd_mm = command_at(lag);
+            // Klipper's shaper pick needs only its PSD: it runs beside all that follows.
+            let pick_psd = psd.clone();
+            let (report, pick) = rayon::join(
+                || {
+                    let meas: Vec<f64> = meas.iter().map(|m| sign * m).collect();
+                    let mut orient = orient;
                     if sign < 0.0 {
-                        d.meas.iter_mut().for_each(|m| *m = -*m);
                         orient.axis_dir = orient.axis_dir.map(|v| -v);
                     }
-                }
-            }
-            // Then the offset that aligns the measured response's phase with the model's
-            // guessed from its magnitude; the fit takes the offset from there as a parameter.
-            let mut start = None;
-            let s0 = fit::frequency_response(&d);
-            if let Some((f0, z0)) = fit::initial_guess_from(&s0) {
-                lag += phase_delay_s(&s0, f0, z0);
-                d.cmd_mm = command_at(lag);
-                start = Some((f0, z0));
-            }
-            clock.offset_s = clock.t_start_s + lag;
-            let retime = |delta: f64| command_at(lag + delta);
-            axes.push(identify(
-                a,
-                d,
-                profile,
-                clock,
-                Prepared {
-                    orientation: Some(orient),
-                    command: describe,
-                    start,
-                    retime: Some(&retime),
-                    psd: Some(psd),
-                    frf: Some(s0),
+                    // The command at the measurement's instants for a clock offset.
+                    let n_meas = meas.len();
+                    let command_at = |lag: f64| -> Vec<f64> {
+                        match &pieces {
+                            // Exact samples of the rebuilt motion.
+                            Some(pieces) => data::sample_pieces(pieces, -lag, ts, n_meas),
+                            None => data::shift(&cmd_own, lag / ts, n_meas),
+                        }
+                    };
+                    let mut d = AxisData {
+                        ts_s: ts,
+                        t0_s: clock.t_start_s,
+                        cmd_mm: if pieces.is_some() {
+                            command_at(lag)
+                        } else {
+                            cmd
+                        },
+                        meas,
+                        channel: Channel::Acc,
+                    };
+                    // The correlation of the command's acceleration with the measured one peaks late
+                    // by the axis' own delay (up to a quarter period near resonance): correlate the
+                    // measurement with the model's response instead, the mode taken from Klipper's
+                    // PSD peak and its half-power width.
+                    let mut lag = lag;
+                    if let Some((fk, _, ik)) = spectrum::peak(&psd.0, &psd.1, 5.0, 200.0) {
+                        let zk = spectrum::half_power_damping(&psd.0, &psd.1, ik)
+                            .unwrap_or(0.05)
+                            .clamp(0.01, 0.3);
+                        let predicted = fit::model_response(&d, fk, zk);
+                        if let Some((delta, sign)) = data::best_lag(&predicted, &d.meas, (0.05 / ts) as i64)
+                        {
+                            lag += delta * ts;
+                            d.cmd_mm = command_at(lag);
+                            if sign < 0.0 {
+                                d.meas.iter_mut().for_each(|m| *m = -*m);
+                                orient.axis_dir = orient.axis_dir.map(|v| -v);
+                            }
+                        }
+                    }
+                    // Then the offset that aligns the measured response's phase with the model's
+                    // guessed from its magnitude; the fit takes the offset from there as a parameter.
+                    let mut start = None;
+                    let s0 = fit::frequency_response(&d);
+                    if let Some((f0, z0)) = fit::initial_guess_from(&s0) {
+                        lag += phase_delay_s(&s0, f0, z0);
+                        d.cmd_mm = command_at(lag);
+                        start = Some((f0, z0));
+                    }
+                    clock.offset_s = clock.t_start_s + lag;
+                    let retime = |delta: f64| command_at(lag + delta);
+                    identify(
+                        a,
+                        d,
+                        profile,
+                        clock,
+                        Prepared {
+                            orientation: Some(orient),
+                            command: describe,
+                            start,
+                            retime: Some(&retime),
+                            psd: Some(psd),
+                            frf: Some(s0),
+                            pick_shaper: false,
+                        },
+                    )
                 },
-            )?);
+                || super::autotune::klipper_pick(&pick_psd.0, &pick_psd.1),
+            );
+            let mut report = report?;
+            report.klipper_shaper = pick;
+            axes.push(report);
         }
     }
     Ok(FitReport {
@@ -458,6 +471,8 @@ struct Prepared<'a> {
     psd: Option<(Vec<f64>, Vec<f64>)>,
     /// The frequency response with the command as given, if computed.
     frf: Option<CrossSpectra>,
+    /// Pick Klipper's shaper here (else the caller does, beside the preparation).
+    pick_shaper: bool,
 }
 
 fn identify(
@@ -489,7 +504,11 @@ fn identify(
     // Klipper's shaper pick needs only the spectrum: it runs beside the fit.
     let (fit, klipper_shaper) = rayon::join(
         || fit::fit_axis(&d, f0, z0, prep.retime),
-        || super::autotune::klipper_pick(&kf, &kp),
+        || {
+            prep.pick_shaper
+                .then(|| super::autotune::klipper_pick(&kf, &kp))
+                .flatten()
+        },
     );
     let mut fit = fit.map_err(|e| RunError::Unidentifiable(format!("axis {name}: {e}")))?;
     // The offset's objective repeats every period of the mode: if the fitted model's
