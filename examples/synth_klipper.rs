@@ -1,6 +1,6 @@
 //! Writes a synthetic Klipper raw accelerometer file of `TEST_RESONANCES` (to try
 //! `calibrate fit` without a printer): `cargo run --release --example synth_klipper --
-//! OUT.csv [AXIS x|y] [F_HZ] [ZETA] [FRICTION_MN] [RATE_HZ] [HZ_PER_SEC]`.
+//! OUT.csv [AXIS x|y] [F_HZ] [ZETA] [FRICTION_MN] [RATE_HZ] [HZ_PER_SEC] [SEED]`.
 use hfbf_gcode::calib::data::KlipperTest;
 use hfbf_gcode::calib::synth::klipper_raw_text;
 
@@ -17,7 +17,7 @@ fn main() {
         (num(3, 48.0), num(4, 0.07), num(5, 80.0)),
         &test,
         num(6, 3200.0),
-        1,
+        num(8, 1.0) as u64,
     );
     std::fs::write(&a[1], text).expect("write");
 }

@@ -159,7 +159,10 @@ fn fit_shaper(kind: ShaperKind, min_freq: f64, f0: f64, df: f64, psd: &[f64]) ->
     // A bin whose power is at most the threshold adds nothing (V ≤ 1): only the bins
     // from the first to the last above it are evaluated.
     let lo = psd.iter().position(|&p| p > threshold).unwrap_or(0);
-    let hi = psd.iter().rposition(|&p| p > threshold).map_or(0, |i| i + 1);
+    let hi = psd
+        .iter()
+        .rposition(|&p| p > threshold)
+        .map_or(0, |i| i + 1);
     let (psd, f_lo) = (&psd[lo..hi.max(lo)], f0 + lo as f64 * df);
     let mut vals = vec![0.0; psd.len()];
     // Klipper goes from the highest test frequency down.

@@ -381,12 +381,40 @@ fn parse_raw_chunk(text: &[u8]) -> RawChunk {
     c
 }
 
+/// A whole file, its megabyte blocks read in parallel (copying a large file out of the
+/// page cache is a tenth of the whole fit's time on one core).
+#[cfg(unix)]
+fn read_parallel(path: &Path) -> std::io::Result<Vec<u8>> {
+    use rayon::prelude::*;
+    use std::os::unix::fs::FileExt;
+    let f = std::fs::File::open(path)?;
+    let len = usize::try_from(f.metadata()?.len()).map_err(std::io::Error::other)?;
+    if len < 1 << 21 {
+        return std::fs::read(path);
+    }
+    let mut buf = vec![0u8; len];
+    buf.par_chunks_mut(1 << 20)
+        .enumerate()
+        .try_for_each(|(b, chunk)| f.read_exact_at(chunk, (b as u64) << 20))?;
+    // A file that grew while being read: the standard way, which reads to its end.
+    let mut probe = [0u8; 1];
+    if f.read_at(&mut probe, len as u64)? != 0 {
+        return std::fs::read(path);
+    }
+    Ok(buf)
+}
+
+#[cfg(not(unix))]
+fn read_parallel(path: &Path) -> std::io::Result<Vec<u8>> {
+    std::fs::read(path)
+}
+
 /// Reads a Klipper raw accelerometer file (`#time,accel_x,accel_y,accel_z`, `%.6f` rows),
 /// in chunks parsed in parallel.
 pub fn read_klipper_raw(path: &Path) -> Result<KlipperRaw, DataError> {
     use rayon::prelude::*;
     let file = path.display().to_string();
-    let text = std::fs::read(path).map_err(|source| RecordingError::Io {
+    let text = read_parallel(path).map_err(|source| RecordingError::Io {
         file: file.clone(),
         source,
     })?;
@@ -407,37 +435,50 @@ pub fn read_klipper_raw(path: &Path) -> Result<KlipperRaw, DataError> {
         .par_windows(2)
         .map(|w| parse_raw_chunk(&text[w[0]..w[1]]))
         .collect();
-    let mut t_s = Vec::with_capacity(chunks.iter().map(|c| c.t_s.len()).sum());
-    let mut acc = Vec::with_capacity(t_s.capacity());
-    let mut line_base = 0u64;
-    for c in chunks {
-        if let Some((line, column, message)) = c.error {
+    // Checked in order (errors name the first bad line), then copied in parallel.
+    let (mut line_base, mut rows, mut prev_last) = (0u64, 0usize, None::<f64>);
+    for c in &chunks {
+        if let Some((line, column, message)) = &c.error {
             return Err(RecordingError::At {
                 file,
                 line: line_base + line,
-                column: Some(column),
-                message,
+                column: Some(*column),
+                message: message.clone(),
             }
             .into());
         }
         // Rows are counted to give the line of a time that does not increase.
-        let across = match (t_s.last(), c.t_s.first()) {
-            (Some(p), Some(t)) if t <= p => Some(0),
+        let across = match (prev_last, c.t_s.first()) {
+            (Some(p), Some(&t)) if t <= p => Some(0),
             _ => None,
         };
         if let Some(k) = across.or(c.not_increasing) {
             return Err(RecordingError::At {
                 file,
-                line: row_line(&text, t_s.len() + k),
+                line: row_line(&text, rows + k),
                 column: Some(1),
                 message: format!("time {} does not increase", c.t_s[k]),
             }
             .into());
         }
         line_base += c.lines;
-        t_s.extend_from_slice(&c.t_s);
-        acc.extend_from_slice(&c.acc);
+        rows += c.t_s.len();
+        prev_last = c.t_s.last().copied().or(prev_last);
     }
+    let mut t_s = vec![0.0; rows];
+    let mut acc = vec![[0.0; 3]; rows];
+    let mut parts = Vec::with_capacity(chunks.len());
+    let (mut t_rest, mut a_rest) = (&mut t_s[..], &mut acc[..]);
+    for c in &chunks {
+        let (t, tr) = t_rest.split_at_mut(c.t_s.len());
+        let (a, ar) = a_rest.split_at_mut(c.acc.len());
+        (t_rest, a_rest) = (tr, ar);
+        parts.push((t, a, c));
+    }
+    parts.into_par_iter().for_each(|(t, a, c)| {
+        t.copy_from_slice(&c.t_s);
+        a.copy_from_slice(&c.acc);
+    });
     if t_s.len() < 200 || t_s[t_s.len() - 1] - t_s[0] < 1.0 {
         return Err(DataError::Unusable(format!(
             "{file}: {} samples over {:.2} s: a calibration needs at least a second of data",
@@ -539,21 +580,37 @@ fn uniform_channels(raw: &KlipperRaw) -> Result<([Vec<f64>; 3], ClockInfo), Data
 pub fn klipper_projection(
     raw: &KlipperRaw,
 ) -> Result<(Vec<f64>, ClockInfo, Orientation), DataError> {
+    use rayon::prelude::*;
     let (ch, info) = uniform_channels(raw)?;
     let n = ch[0].len();
     let mean = Vector3::from_fn(|k, _| ch[k].iter().sum::<f64>() / n as f64);
     let g = mean.norm();
     let gdir = if g > 0.0 { mean / g } else { Vector3::z() };
-    let (mut sxx, mut sxy, mut sxz, mut syy, mut syz, mut szz) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-    for i in 0..n {
-        let (x, y, z) = (ch[0][i] - mean[0], ch[1][i] - mean[1], ch[2][i] - mean[2]);
-        sxx += x * x;
-        sxy += x * y;
-        sxz += x * z;
-        syy += y * y;
-        syz += y * z;
-        szz += z * z;
+    // The covariance over fixed blocks in parallel, added in order.
+    const BLOCK: usize = 1 << 15;
+    let parts: Vec<[f64; 6]> = (0..n.div_ceil(BLOCK))
+        .into_par_iter()
+        .map(|b| {
+            let mut s = [0.0f64; 6];
+            for i in b * BLOCK..((b + 1) * BLOCK).min(n) {
+                let (x, y, z) = (ch[0][i] - mean[0], ch[1][i] - mean[1], ch[2][i] - mean[2]);
+                s[0] += x * x;
+                s[1] += x * y;
+                s[2] += x * z;
+                s[3] += y * y;
+                s[4] += y * z;
+                s[5] += z * z;
+            }
+            s
+        })
+        .collect();
+    let mut t = [0.0f64; 6];
+    for p in &parts {
+        for (a, x) in t.iter_mut().zip(p) {
+            *a += x;
+        }
     }
+    let [sxx, sxy, sxz, syy, syz, szz] = t;
     let cov = Matrix3::new(sxx, sxy, sxz, sxy, syy, syz, sxz, syz, szz) / n as f64;
     let p = Matrix3::identity() - gdir * gdir.transpose();
     let eig = (p * cov * p).symmetric_eigen();
@@ -572,6 +629,7 @@ pub fn klipper_projection(
     }
     let along = (dir.transpose() * cov * dir)[0];
     let proj: Vec<f64> = (0..n)
+        .into_par_iter()
         .map(|i| dir[0] * ch[0][i] + dir[1] * ch[1][i] + dir[2] * ch[2][i])
         .collect();
     Ok((
@@ -874,30 +932,32 @@ pub fn sample_pieces(pieces: &[(f64, f64)], t_first: f64, ts: f64, n: usize) -> 
     }
     const BLOCK: usize = 1 << 14;
     let mut out = vec![0.0; n];
-    out.par_chunks_mut(BLOCK).enumerate().for_each(|(b, chunk)| {
-        let k0 = b * BLOCK;
-        let t_at = |k: usize| t_first + k as f64 * ts;
-        // Pieces that end at or before the block's first instant are behind it.
-        let mut j = pieces.partition_point(|p| p.0 <= t_at(k0));
-        for (i, o) in chunk.iter_mut().enumerate() {
-            let t = t_at(k0 + i);
-            if t <= 0.0 {
-                *o = 0.0;
-                continue;
+    out.par_chunks_mut(BLOCK)
+        .enumerate()
+        .for_each(|(b, chunk)| {
+            let k0 = b * BLOCK;
+            let t_at = |k: usize| t_first + k as f64 * ts;
+            // Pieces that end at or before the block's first instant are behind it.
+            let mut j = pieces.partition_point(|p| p.0 <= t_at(k0));
+            for (i, o) in chunk.iter_mut().enumerate() {
+                let t = t_at(k0 + i);
+                if t <= 0.0 {
+                    *o = 0.0;
+                    continue;
+                }
+                while j < pieces.len() && pieces[j].0 <= t {
+                    j += 1;
+                }
+                let (t_s, x_s, v_s) = starts[j];
+                let (a, v) = if j < pieces.len() {
+                    (pieces[j].1, v_s)
+                } else {
+                    (0.0, 0.0)
+                };
+                let dt = t - t_s;
+                *o = x_s + v * dt + 0.5 * a * dt * dt;
             }
-            while j < pieces.len() && pieces[j].0 <= t {
-                j += 1;
-            }
-            let (t_s, x_s, v_s) = starts[j];
-            let (a, v) = if j < pieces.len() {
-                (pieces[j].1, v_s)
-            } else {
-                (0.0, 0.0)
-            };
-            let dt = t - t_s;
-            *o = x_s + v * dt + 0.5 * a * dt * dt;
-        }
-    });
+        });
     out
 }
 
@@ -965,15 +1025,19 @@ pub fn best_lag(model: &[f64], meas: &[f64], max_lag: i64) -> Option<(f64, f64)>
         dot(&model[a..a + len], &meas[b..b + len])
     };
     let corr = |l: i64| corr_of(model, &centred, l);
-    let largest = |range: std::ops::RangeInclusive<i64>, c: &dyn Fn(i64) -> f64| {
-        range.fold((0i64, 0.0f64), |best, l| {
-            let v = c(l);
-            if v.abs() > best.1.abs() {
-                (l, v)
-            } else {
-                best
-            }
-        })
+    // The lag of the largest |correlation| (the earliest on ties), lags in parallel.
+    let largest = |range: std::ops::RangeInclusive<i64>, c: &(dyn Fn(i64) -> f64 + Sync)| {
+        use rayon::prelude::*;
+        range.into_par_iter().map(|l| (l, c(l))).reduce(
+            || (i64::MAX, 0.0f64),
+            |a, b| {
+                if b.1.abs() > a.1.abs() || (b.1.abs() == a.1.abs() && b.0 < a.0) {
+                    b
+                } else {
+                    a
+                }
+            },
+        )
     };
     const D: usize = 4;
     let centre = if max_lag > 8 * D as i64 {
@@ -1060,17 +1124,19 @@ pub fn correlation_lag(signal: &[f64], meas: &[f64], ts: f64) -> Option<(f64, f6
             )
         })
         .collect();
-    let mut planner = FftPlanner::<f64>::new();
-    planner.plan_fft_forward(len).process(&mut z);
+    let fft = FftPlanner::<f64>::new().plan_fft_forward(len);
+    fft.process(&mut z);
+    // The inverse by the same (already planned) forward transform: ifft(x) = conj(fft(conj
+    // x)) / len; the scale does not move the peak, and only real parts are read.
     let mut a: Vec<Complex64> = (0..len)
         .map(|k| {
             let (zk, zc) = (z[k], z[(len - k) % len].conj());
             let m = (zk + zc) * 0.5;
             let s = (zk - zc) * Complex64::new(0.0, -0.5);
-            m * s.conj()
+            (m * s.conj()).conj()
         })
         .collect();
-    planner.plan_fft_inverse(len).process(&mut a);
+    fft.process(&mut a);
     // corr[L] = Σ meas[i + L]·acc[i]: the command starts L blocks into the recording.
     let max_lag = n.saturating_sub(1);
     let min_lag = -(acc.len() as i64 - 1);

@@ -255,7 +255,13 @@ fn responses(
         || respond_range(&rec, start, 0, ua, fa),
         || {
             let (mut su, mut sf) = (vec![0.0; warm], vec![0.0; warm]);
-            let at_m = respond_range(&rec, RecState::at_rest(u[m - warm]), m - warm, &mut su, &mut sf);
+            let at_m = respond_range(
+                &rec,
+                RecState::at_rest(u[m - warm]),
+                m - warm,
+                &mut su,
+                &mut sf,
+            );
             respond_range(&rec, at_m, m, &mut *ub, &mut *fb);
             at_m
         },
@@ -599,37 +605,54 @@ pub fn initial_guess_from(s: &CrossSpectra) -> Option<(f64, f64)> {
         return None;
     }
     let total: f64 = bins.iter().map(|(_, h, c)| c * h.norm_sqr()).sum();
-    let mut best: Option<(f64, f64, f64)> = None;
+    // The grid's frequencies (1 % steps), each scored over the damping ratios in parallel.
+    let mut grid = Vec::new();
     let mut f_n = 2.0f64;
     while f_n <= 250.0 {
-        let w = std::f64::consts::TAU * f_n;
-        for &zeta in &[0.01, 0.02, 0.035, 0.05, 0.07, 0.1, 0.14, 0.2, 0.3] {
-            let (mut hm_h, mut hm_hm) = (0.0, 0.0);
-            let model: Vec<rustfft::num_complex::Complex64> = bins
-                .iter()
-                .map(|&(f, _, _)| {
-                    let sj = rustfft::num_complex::Complex64::new(0.0, std::f64::consts::TAU * f);
-                    let num =
-                        rustfft::num_complex::Complex64::new(w * w, 0.0) + sj * (2.0 * zeta * w);
-                    num / (sj * sj + sj * (2.0 * zeta * w) + w * w)
-                })
-                .collect();
-            for (m, (_, h, c)) in model.iter().zip(&bins) {
-                hm_h += c * (h * m.conj()).re;
-                hm_hm += c * m.norm_sqr();
-            }
-            let g = if hm_hm > 0.0 { hm_h / hm_hm } else { 0.0 };
-            let cost: f64 = model
-                .iter()
-                .zip(&bins)
-                .map(|(m, (_, h, c))| c * (h - m * g).norm_sqr())
-                .sum::<f64>()
-                / total.max(f64::MIN_POSITIVE);
-            if best.is_none_or(|b| cost < b.2) {
-                best = Some((f_n, zeta, cost));
-            }
-        }
+        grid.push(f_n);
         f_n *= 1.01;
+    }
+    let scored: Vec<(f64, f64, f64)> = grid
+        .par_iter()
+        .map(|&f_n| {
+            let w = std::f64::consts::TAU * f_n;
+            let mut best = (f_n, 0.0, f64::INFINITY);
+            for &zeta in &[0.01, 0.02, 0.035, 0.05, 0.07, 0.1, 0.14, 0.2, 0.3] {
+                let (mut hm_h, mut hm_hm) = (0.0, 0.0);
+                let model: Vec<rustfft::num_complex::Complex64> = bins
+                    .iter()
+                    .map(|&(f, _, _)| {
+                        let sj =
+                            rustfft::num_complex::Complex64::new(0.0, std::f64::consts::TAU * f);
+                        let num = rustfft::num_complex::Complex64::new(w * w, 0.0)
+                            + sj * (2.0 * zeta * w);
+                        num / (sj * sj + sj * (2.0 * zeta * w) + w * w)
+                    })
+                    .collect();
+                for (m, (_, h, c)) in model.iter().zip(&bins) {
+                    hm_h += c * (h * m.conj()).re;
+                    hm_hm += c * m.norm_sqr();
+                }
+                let g = if hm_hm > 0.0 { hm_h / hm_hm } else { 0.0 };
+                let cost: f64 = model
+                    .iter()
+                    .zip(&bins)
+                    .map(|(m, (_, h, c))| c * (h - m * g).norm_sqr())
+                    .sum::<f64>()
+                    / total.max(f64::MIN_POSITIVE);
+                if cost < best.2 {
+                    best = (f_n, zeta, cost);
+                }
+            }
+            best
+        })
+        .collect();
+    // The first of the lowest, in grid order (as one sequential scan).
+    let mut best: Option<(f64, f64, f64)> = None;
+    for c in scored {
+        if best.is_none_or(|b| c.2 < b.2) {
+            best = Some(c);
+        }
     }
     best.map(|(f, z, _)| (f, z))
 }
@@ -888,17 +911,46 @@ fn normal_matrix(
     r: &Responses,
 ) -> SMatrix<f64, 6, 6> {
     let n = held[0].len();
+    let block = n.div_ceil(FUSED_BLOCKS).max(1);
+    // The 21 products of the upper triangle over fixed blocks in parallel, added in order.
+    let parts: Vec<[f64; 21]> = (0..n.div_ceil(block))
+        .into_par_iter()
+        .map(|b| {
+            let mut s = [0.0f64; 21];
+            for i in b * block..((b + 1) * block).min(n) {
+                let g = [
+                    held[0][i],
+                    held[1][i],
+                    offset.map_or(0.0, |o| o[i]),
+                    r.u[i],
+                    r.f[i],
+                    1.0,
+                ];
+                let mut k = 0;
+                for a in 0..6 {
+                    for c in a..6 {
+                        s[k] += g[a] * g[c];
+                        k += 1;
+                    }
+                }
+            }
+            s
+        })
+        .collect();
     let mut m = SMatrix::<f64, 6, 6>::zeros();
-    for i in 0..n {
-        let g = SVector::<f64, 6>::from([
-            held[0][i],
-            held[1][i],
-            offset.map_or(0.0, |o| o[i]),
-            r.u[i],
-            r.f[i],
-            1.0,
-        ]);
-        m += g * g.transpose();
+    for p in &parts {
+        let mut k = 0;
+        for a in 0..6 {
+            for c in a..6 {
+                m[(a, c)] += p[k];
+                k += 1;
+            }
+        }
+    }
+    for a in 0..6 {
+        for c in 0..a {
+            m[(a, c)] = m[(c, a)];
+        }
     }
     if offset.is_none() {
         m[(2, 2)] = 1.0;

@@ -279,7 +279,8 @@ pub fn fit_recording(
                             .unwrap_or(0.05)
                             .clamp(0.01, 0.3);
                         let predicted = fit::model_response(&d, fk, zk);
-                        if let Some((delta, sign)) = data::best_lag(&predicted, &d.meas, (0.05 / ts) as i64)
+                        if let Some((delta, sign)) =
+                            data::best_lag(&predicted, &d.meas, (0.05 / ts) as i64)
                         {
                             lag += delta * ts;
                             d.cmd_mm = command_at(lag);
@@ -412,7 +413,10 @@ pub fn aligned_print_log(
 
 /// The command's extra delay against the measurement (s): the shift that best aligns the
 /// measured frequency response's phase with the model's (coherence-weighted, robust to
-/// phase wrapping: minimises Σ w·(1 − cos(φ_measured − φ_model + ωΔ))).
+/// phase wrapping: minimises Σ w·(1 − s·cos(φ_measured − φ_model + ωΔ))) — with s = ±1:
+/// the fit's sensor gain takes either sign, and a sign flipped upstream (a sensor mounted
+/// the other way, or an alignment that chose the other sign) must not be mistaken for a
+/// delay (for a narrowband response, half a period).
 fn phase_delay_s(s: &CrossSpectra, f_n: f64, zeta: f64) -> f64 {
     let Some((lo, hi)) = fit::excited_band(s) else {
         return 0.0;
@@ -424,28 +428,36 @@ fn phase_delay_s(s: &CrossSpectra, f_n: f64, zeta: f64) -> f64 {
             (std::f64::consts::TAU * s.freq_hz[i], r, s.coherence(i))
         })
         .collect();
-    let cost = |delta: f64| -> f64 {
-        bins.iter()
-            .map(|&(w, r, c)| c * (1.0 - (r + w * delta).cos()))
-            .sum()
-    };
-    // Coarse scan over ±20 ms in 0.1 ms steps, then ten times finer around the best,
-    // down to 0.1 ns.
-    let mut best = (0.0, cost(0.0));
-    let (mut span, mut points) = (0.02, 200);
-    while span > 1e-9 {
-        let centre = best.0;
-        for k in -points..=points {
-            let delta = centre + span * k as f64 / points as f64;
-            let c = cost(delta);
-            if c < best.1 {
-                best = (delta, c);
+    let scan = |sign: f64| -> (f64, f64) {
+        let cost = |delta: f64| -> f64 {
+            bins.iter()
+                .map(|&(w, r, c)| c * (1.0 - sign * (r + w * delta).cos()))
+                .sum()
+        };
+        // Coarse scan over ±20 ms in 0.1 ms steps, then ten times finer around the best,
+        // down to 0.1 ns.
+        let mut best = (0.0, cost(0.0));
+        let (mut span, mut points) = (0.02, 200);
+        while span > 1e-9 {
+            let centre = best.0;
+            for k in -points..=points {
+                let delta = centre + span * k as f64 / points as f64;
+                let c = cost(delta);
+                if c < best.1 {
+                    best = (delta, c);
+                }
             }
+            span *= 2.0 / points as f64;
+            points = 10;
         }
-        span *= 2.0 / points as f64;
-        points = 10;
+        best
+    };
+    let (same, flipped) = rayon::join(|| scan(1.0), || scan(-1.0));
+    if flipped.1 < same.1 {
+        flipped.0
+    } else {
+        same.0
     }
-    best.0
 }
 
 fn model_h(f_hz: f64, fn_hz: f64, zeta: f64, gain: f64) -> Complex64 {

@@ -268,7 +268,10 @@ mod tests {
         let mut count = 0;
         let mut start = 0;
         while start + nseg <= n {
-            let (bx, by) = (spectrum(&x[start..start + nseg]), spectrum(&y[start..start + nseg]));
+            let (bx, by) = (
+                spectrum(&x[start..start + nseg]),
+                spectrum(&y[start..start + nseg]),
+            );
             for k in 0..bins {
                 sxx[k] += bx[k].norm_sqr();
                 syy[k] += by[k].norm_sqr();
