@@ -428,31 +428,58 @@ fn phase_delay_s(s: &CrossSpectra, f_n: f64, zeta: f64) -> f64 {
             (std::f64::consts::TAU * s.freq_hz[i], r, s.coherence(i))
         })
         .collect();
-    let scan = |sign: f64| -> (f64, f64) {
-        let cost = |delta: f64| -> f64 {
-            bins.iter()
-                .map(|&(w, r, c)| c * (1.0 - sign * (r + w * delta).cos()))
-                .sum()
-        };
-        // Coarse scan over ±20 ms in 0.1 ms steps, then ten times finer around the best,
-        // down to 0.1 ns.
-        let mut best = (0.0, cost(0.0));
-        let (mut span, mut points) = (0.02, 200);
+    let cost = |sign: f64, delta: f64| -> f64 {
+        bins.iter()
+            .map(|&(w, r, c)| c * (1.0 - sign * (r + w * delta).cos()))
+            .sum()
+    };
+    // Coarse scan over ±20 ms in 0.1 ms steps, shared by both signs: Σ c·cos(r + ωΔ) by
+    // turning each bin's phasor one step at a time (no cosines); then, per sign, ten
+    // times finer around its best, down to 0.1 ns.
+    const COARSE: i64 = 200;
+    let (span0, step0) = (0.02, 0.02 / COARSE as f64);
+    let mut phasor: Vec<(Complex64, Complex64, f64)> = bins
+        .iter()
+        .map(|&(w, r, c)| {
+            (
+                Complex64::from_polar(1.0, r - w * span0),
+                Complex64::from_polar(1.0, w * step0),
+                c,
+            )
+        })
+        .collect();
+    let total: f64 = bins.iter().map(|b| b.2).sum();
+    let (mut same, mut flipped) = ((0.0, f64::INFINITY), (0.0, f64::INFINITY));
+    for k in -COARSE..=COARSE {
+        let delta = step0 * k as f64;
+        let sum_cos: f64 = phasor.iter().map(|(z, _, c)| c * z.re).sum();
+        if total - sum_cos < same.1 {
+            same = (delta, total - sum_cos);
+        }
+        if total + sum_cos < flipped.1 {
+            flipped = (delta, total + sum_cos);
+        }
+        for (z, turn, _) in phasor.iter_mut() {
+            *z *= *turn;
+        }
+    }
+    let refine = |sign: f64, start: f64| -> (f64, f64) {
+        let mut best = (start, cost(sign, start));
+        let (mut span, points) = (2.0 * step0, 10);
         while span > 1e-9 {
             let centre = best.0;
             for k in -points..=points {
                 let delta = centre + span * k as f64 / points as f64;
-                let c = cost(delta);
+                let c = cost(sign, delta);
                 if c < best.1 {
                     best = (delta, c);
                 }
             }
             span *= 2.0 / points as f64;
-            points = 10;
         }
         best
     };
-    let (same, flipped) = rayon::join(|| scan(1.0), || scan(-1.0));
+    let (same, flipped) = rayon::join(|| refine(1.0, same.0), || refine(-1.0, flipped.0));
     if flipped.1 < same.1 {
         flipped.0
     } else {
