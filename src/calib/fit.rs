@@ -703,14 +703,24 @@ pub fn fit_axis(
     let mut cmd = d.cmd_mm.clone();
     let mut p = [(std::f64::consts::TAU * f0_hz).ln(), clamp_zeta(zeta0), 0.0];
     let mut phi_sign = 0.0;
-    let (mut theta, mut rss, mut chol) = eval(&cmd, p, phi_sign, &mut r);
+    let h = 1e-4;
+    // The start, and beside it the first iteration's differences of the command's response.
+    let (qa, qb) = ([p[0] + h, p[1], p[2]], [p[0], p[1] + h, p[2]]);
+    let ((mut theta, mut rss, mut chol), _) = rayon::join(
+        || eval(&cmd, p, phi_sign, &mut r),
+        || {
+            rayon::join(
+                || linear_response(d, &cmd, qa[0].exp(), clamp_zeta(qa[1]), &mut sa.u),
+                || linear_response(d, &cmd, qb[0].exp(), clamp_zeta(qb[1]), &mut sb.u),
+            )
+        },
+    );
+    let mut fd_ready = true;
     let mut lambda = 1e-3;
     let mut iterations = 0;
-    let h = 1e-4;
     // Columns of the Jacobian with θ held (for the standard errors).
     let mut held = [vec![0.0; n], vec![0.0; n]];
     let mut offset_col = vec![0.0; n];
-    let mut fd_ready = false;
     for _ in 0..60 {
         iterations += 1;
         let (qa, qb) = ([p[0] + h, p[1], p[2]], [p[0], p[1] + h, p[2]]);
@@ -1025,16 +1035,9 @@ pub fn residual(d: &AxisData, fit: &AxisFit) -> Vec<f64> {
 
 /// The linear model's response (channel units, unit gain, no friction) at f_n, ζ.
 pub fn model_response(d: &AxisData, f_hz: f64, zeta: f64) -> Vec<f64> {
-    let mut r = Responses::default();
-    responses(
-        d,
-        &d.cmd_mm,
-        std::f64::consts::TAU * f_hz,
-        zeta,
-        0.0,
-        &mut r,
-    );
-    r.u
+    let mut out = Vec::new();
+    linear_response(d, &d.cmd_mm, std::f64::consts::TAU * f_hz, zeta, &mut out);
+    out
 }
 
 #[cfg(test)]
