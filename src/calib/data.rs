@@ -586,30 +586,20 @@ pub fn klipper_projection(
     let mean = Vector3::from_fn(|k, _| ch[k].iter().sum::<f64>() / n as f64);
     let g = mean.norm();
     let gdir = if g > 0.0 { mean / g } else { Vector3::z() };
-    // The covariance over fixed blocks in parallel, added in order.
-    const BLOCK: usize = 1 << 15;
-    let parts: Vec<[f64; 6]> = (0..n.div_ceil(BLOCK))
-        .into_par_iter()
-        .map(|b| {
-            let mut s = [0.0f64; 6];
-            for i in b * BLOCK..((b + 1) * BLOCK).min(n) {
-                let (x, y, z) = (ch[0][i] - mean[0], ch[1][i] - mean[1], ch[2][i] - mean[2]);
-                s[0] += x * x;
-                s[1] += x * y;
-                s[2] += x * z;
-                s[3] += y * y;
-                s[4] += y * z;
-                s[5] += z * z;
-            }
-            s
-        })
-        .collect();
-    let mut t = [0.0f64; 6];
-    for p in &parts {
-        for (a, x) in t.iter_mut().zip(p) {
-            *a += x;
+    // The covariance, over fixed blocks in parallel.
+    let t = crate::num::ordered_block_sums(n, 1 << 15, |range| {
+        let mut s = [0.0f64; 6];
+        for i in range {
+            let (x, y, z) = (ch[0][i] - mean[0], ch[1][i] - mean[1], ch[2][i] - mean[2]);
+            s[0] += x * x;
+            s[1] += x * y;
+            s[2] += x * z;
+            s[3] += y * y;
+            s[4] += y * z;
+            s[5] += z * z;
         }
-    }
+        s
+    });
     let [sxx, sxy, sxz, syy, syz, szz] = t;
     let cov = Matrix3::new(sxx, sxy, sxz, sxy, syy, syz, sxz, syz, szz) / n as f64;
     let p = Matrix3::identity() - gdir * gdir.transpose();

@@ -489,31 +489,21 @@ fn project(meas: &[f64], ru: &[f64], rf: &[f64]) -> (Vector3<f64>, f64, Option<C
     let n = meas.len();
     let (ru, rf) = (&ru[..n], &rf[..n]);
     let block = n.div_ceil(FUSED_BLOCKS).max(1);
-    // Fixed blocks in parallel, their sums added in order (the same on any thread count).
-    let sums: Vec<[f64; 8]> = (0..n.div_ceil(block))
-        .into_par_iter()
-        .map(|b| {
-            let mut s = [0.0f64; 8];
-            for i in b * block..((b + 1) * block).min(n) {
-                let (x, w, m) = (ru[i], rf[i], meas[i]);
-                s[0] += x * x;
-                s[1] += x * w;
-                s[2] += w * w;
-                s[3] += x;
-                s[4] += w;
-                s[5] += x * m;
-                s[6] += w * m;
-                s[7] += m;
-            }
-            s
-        })
-        .collect();
-    let mut t = [0.0f64; 8];
-    for s in &sums {
-        for (a, x) in t.iter_mut().zip(s) {
-            *a += x;
+    let t = crate::num::ordered_block_sums(n, block, |range| {
+        let mut s = [0.0f64; 8];
+        for i in range {
+            let (x, w, m) = (ru[i], rf[i], meas[i]);
+            s[0] += x * x;
+            s[1] += x * w;
+            s[2] += w * w;
+            s[3] += x;
+            s[4] += w;
+            s[5] += x * m;
+            s[6] += w * m;
+            s[7] += m;
         }
-    }
+        s
+    });
     let [suu, suf, sff, su, sf, sum, sfm, sm] = t;
     let a = Matrix3::new(suu, suf, su, suf, sff, sf, su, sf, n as f64);
     let Some(ch) = a.cholesky() else {
@@ -522,20 +512,14 @@ fn project(meas: &[f64], ru: &[f64], rf: &[f64]) -> (Vector3<f64>, f64, Option<C
     let theta = ch.solve(&Vector3::new(sum, sfm, sm));
     // Summed explicitly: eᵀe = mᵀm − θᵀXᵀm loses the digits that decide steps near the
     // optimum when the fit explains nearly all of the variance.
-    let rss: f64 = (0..n.div_ceil(block))
-        .into_par_iter()
-        .map(|b| {
-            let mut s = [0.0f64; 4];
-            let range = b * block..((b + 1) * block).min(n);
-            for (j, i) in range.enumerate() {
-                let e = meas[i] - theta[0] * ru[i] - theta[1] * rf[i] - theta[2];
-                s[j % 4] += e * e;
-            }
-            (s[0] + s[1]) + (s[2] + s[3])
-        })
-        .collect::<Vec<f64>>()
-        .iter()
-        .sum();
+    let [rss] = crate::num::ordered_block_sums(n, block, |range| {
+        let mut s = [0.0f64; 4];
+        for (j, i) in range.enumerate() {
+            let e = meas[i] - theta[0] * ru[i] - theta[1] * rf[i] - theta[2];
+            s[j % 4] += e * e;
+        }
+        [(s[0] + s[1]) + (s[2] + s[3])]
+    });
     (theta, rss, Some(ch))
 }
 
@@ -922,39 +906,34 @@ fn normal_matrix(
 ) -> SMatrix<f64, 6, 6> {
     let n = held[0].len();
     let block = n.div_ceil(FUSED_BLOCKS).max(1);
-    // The 21 products of the upper triangle over fixed blocks in parallel, added in order.
-    let parts: Vec<[f64; 21]> = (0..n.div_ceil(block))
-        .into_par_iter()
-        .map(|b| {
-            let mut s = [0.0f64; 21];
-            for i in b * block..((b + 1) * block).min(n) {
-                let g = [
-                    held[0][i],
-                    held[1][i],
-                    offset.map_or(0.0, |o| o[i]),
-                    r.u[i],
-                    r.f[i],
-                    1.0,
-                ];
-                let mut k = 0;
-                for a in 0..6 {
-                    for c in a..6 {
-                        s[k] += g[a] * g[c];
-                        k += 1;
-                    }
+    // The 21 products of the upper triangle.
+    let sums = crate::num::ordered_block_sums(n, block, |range| {
+        let mut s = [0.0f64; 21];
+        for i in range {
+            let g = [
+                held[0][i],
+                held[1][i],
+                offset.map_or(0.0, |o| o[i]),
+                r.u[i],
+                r.f[i],
+                1.0,
+            ];
+            let mut k = 0;
+            for a in 0..6 {
+                for c in a..6 {
+                    s[k] += g[a] * g[c];
+                    k += 1;
                 }
             }
-            s
-        })
-        .collect();
+        }
+        s
+    });
     let mut m = SMatrix::<f64, 6, 6>::zeros();
-    for p in &parts {
-        let mut k = 0;
-        for a in 0..6 {
-            for c in a..6 {
-                m[(a, c)] += p[k];
-                k += 1;
-            }
+    let mut k = 0;
+    for a in 0..6 {
+        for c in a..6 {
+            m[(a, c)] = sums[k];
+            k += 1;
         }
     }
     for a in 0..6 {
