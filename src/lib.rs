@@ -18,6 +18,7 @@
 pub mod calib;
 pub mod cli;
 pub mod control;
+pub mod diag;
 pub mod gcode;
 pub mod io;
 pub mod model;

@@ -56,7 +56,7 @@ pub fn detect(path: &Path) -> Result<Format, DataError> {
 }
 
 /// Linear interpolation of `(t, v)` rows onto `t0 + k·ts`.
-fn resample(t: &[f64], v: &[f64], t0: f64, ts: f64, n: usize) -> Vec<f64> {
+pub(crate) fn resample(t: &[f64], v: &[f64], t0: f64, ts: f64, n: usize) -> Vec<f64> {
     let mut out = Vec::with_capacity(n);
     let mut j = 0;
     for k in 0..n {
@@ -72,7 +72,7 @@ fn resample(t: &[f64], v: &[f64], t0: f64, ts: f64, n: usize) -> Vec<f64> {
 }
 
 /// The uniform clock of sample times `t`: (t0, ts, n, rms jitter in s).
-fn clock(t: &[f64]) -> (f64, f64, usize, f64) {
+pub(crate) fn clock(t: &[f64]) -> (f64, f64, usize, f64) {
     let n = t.len();
     let ts = (t[n - 1] - t[0]) / (n - 1) as f64;
     let jitter = (t

@@ -3,6 +3,7 @@
 
 mod calibrate;
 mod check;
+mod diagnose;
 mod output;
 mod paper;
 mod plan;
@@ -48,6 +49,9 @@ enum Command {
     /// Calibration: `calibrate gen` writes the motion program, `calibrate fit` identifies
     /// each axis from an accelerometer recording of it.
     Calibrate(calibrate::CalibrateArgs),
+    /// Find where a recording and the profile's simulation disagree, name the missing
+    /// physics, fit it, and show the held-out improvement.
+    Diagnose(diagnose::DiagnoseArgs),
 }
 
 /// Parses the process arguments, runs, and maps the outcome to an exit code.
@@ -92,5 +96,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Verify(args)) => verify::run(args),
         Some(Command::Paper(args)) => paper::run(args),
         Some(Command::Calibrate(args)) => calibrate::run(args),
+        Some(Command::Diagnose(args)) => diagnose::run(args),
     }
 }
