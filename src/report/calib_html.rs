@@ -7,23 +7,29 @@ use plotters::prelude::*;
 
 use crate::calib::run::{AxisReport, FitReport};
 
-const BLUE: RGBColor = RGBColor(0x1f, 0x77, 0xb4);
-const RED: RGBColor = RGBColor(0xd6, 0x27, 0x28);
-const GREEN: RGBColor = RGBColor(0x2c, 0xa0, 0x2c);
-const ORANGE: RGBColor = RGBColor(0xff, 0x7f, 0x0e);
+pub(crate) const BLUE: RGBColor = RGBColor(0x1f, 0x77, 0xb4);
+pub(crate) const RED: RGBColor = RGBColor(0xd6, 0x27, 0x28);
+pub(crate) const GREEN: RGBColor = RGBColor(0x2c, 0xa0, 0x2c);
+pub(crate) const ORANGE: RGBColor = RGBColor(0xff, 0x7f, 0x0e);
 
-struct Line<'a> {
-    label: &'a str,
-    points: Vec<(f64, f64)>,
-    color: RGBColor,
+/// One labelled line of a [`chart`].
+pub(crate) struct Line<'a> {
+    pub(crate) label: &'a str,
+    pub(crate) points: Vec<(f64, f64)>,
+    pub(crate) color: RGBColor,
+    /// Stroke width (px).
+    pub(crate) width: u32,
 }
 
-fn chart(
+/// An SVG line chart (900 × 300) of `lines`, with labelled vertical markers `vlines` and
+/// light shaded x spans `spans` (x0, x1) behind the lines. Empty when nothing is finite.
+pub(crate) fn chart(
     title: &str,
     x_desc: &str,
     y_desc: &str,
     lines: &[Line],
     vlines: &[(f64, &str, RGBColor)],
+    spans: &[(f64, f64)],
 ) -> String {
     let mut svg = String::new();
     {
@@ -61,11 +67,20 @@ fn chart(
             return String::new();
         };
         let _ = c.configure_mesh().x_desc(x_desc).y_desc(y_desc).draw();
+        // Spans narrower than ~3 px are widened so that they stay visible.
+        let min_w = (x1 - x0) * 0.004;
+        let _ = c.draw_series(spans.iter().filter_map(|&(a, b)| {
+            let (a, b) = (a.min(b), a.max(b));
+            let grow = ((min_w - (b - a)) / 2.0).max(0.0);
+            let (a, b) = ((a - grow).max(x0), (b + grow).min(x1));
+            (b > a)
+                .then(|| Rectangle::new([(a, y0 - pad), (b, y1 + pad)], ORANGE.mix(0.18).filled()))
+        }));
         for l in lines {
             let color = l.color;
             if let Ok(s) = c.draw_series(LineSeries::new(
                 l.points.iter().cloned(),
-                color.stroke_width(2),
+                color.stroke_width(l.width),
             )) {
                 s.label(l.label)
                     .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
@@ -80,14 +95,97 @@ fn chart(
                     .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
             }
         }
+        let position = legend_corner(&c, lines, vlines);
         let _ = c
             .configure_series_labels()
+            .position(position)
             .background_style(WHITE.mix(0.8))
             .border_style(BLACK)
             .draw();
         let _ = root.present();
     }
     svg
+}
+
+/// The corner of the plotting area where the legend covers the fewest drawn points.
+fn legend_corner<DB: DrawingBackend>(
+    c: &ChartContext<
+        DB,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+    >,
+    lines: &[Line],
+    vlines: &[(f64, &str, RGBColor)],
+) -> SeriesLabelPosition {
+    let labels: Vec<&str> = lines
+        .iter()
+        .map(|l| l.label)
+        .chain(vlines.iter().map(|v| v.1))
+        .collect();
+    let font = ("sans-serif", 12).into_font();
+    let text_w = labels
+        .iter()
+        .map(|s| {
+            font.box_size(s)
+                .map(|b| b.0 as i32)
+                .unwrap_or(7 * s.chars().count() as i32)
+        })
+        .max()
+        .unwrap_or(0);
+    // The legend box as plotters lays it out: 30 px of sample line, 10 px margins,
+    // 5 px from the area's edge.
+    let (w, h) = (text_w + 50, 15 * labels.len() as i32 + 20);
+    let (xr, yr) = c.plotting_area().get_pixel_range();
+    let (aw, ah) = (xr.end - xr.start, yr.end - yr.start);
+    let corners = [
+        (SeriesLabelPosition::UpperRight, aw - w - 5, 5),
+        (SeriesLabelPosition::UpperLeft, 5, 5),
+        (SeriesLabelPosition::LowerRight, aw - w - 5, ah - h - 5),
+        (SeriesLabelPosition::LowerLeft, 5, ah - h - 5),
+    ];
+    let mut hits = [0usize; 4];
+    let mut count = |p: (i32, i32)| {
+        let (px, py) = (p.0 - xr.start, p.1 - yr.start);
+        for (k, &(_, bx, by)) in corners.iter().enumerate() {
+            if px >= bx && px <= bx + w && py >= by && py <= by + h {
+                hits[k] += 1;
+            }
+        }
+    };
+    for l in lines {
+        let pts: Vec<(i32, i32)> = l
+            .points
+            .iter()
+            .filter(|p| p.0.is_finite() && p.1.is_finite())
+            .map(|p| c.backend_coord(p))
+            .collect();
+        for (i, &p) in pts.iter().enumerate() {
+            count(p);
+            // Segments are followed every few pixels, so long ones count too.
+            if let Some(&q) = pts.get(i + 1) {
+                let steps = ((q.0 - p.0).abs().max((q.1 - p.1).abs()) / 4).min(400);
+                for s in 1..steps {
+                    let f = s as f64 / steps as f64;
+                    count((
+                        p.0 + ((q.0 - p.0) as f64 * f) as i32,
+                        p.1 + ((q.1 - p.1) as f64 * f) as i32,
+                    ));
+                }
+            }
+        }
+    }
+    for &(x, _, _) in vlines {
+        let px = c.backend_coord(&(x, 0.0)).0 - xr.start;
+        for (k, &(_, bx, _)) in corners.iter().enumerate() {
+            if px >= bx && px <= bx + w {
+                hits[k] += 1000;
+            }
+        }
+    }
+    let best = (0..4).min_by_key(|&k| hits[k]).unwrap_or(0);
+    corners
+        .into_iter()
+        .nth(best)
+        .map_or(SeriesLabelPosition::UpperRight, |c| c.0)
 }
 
 fn esc(s: &str) -> String {
@@ -207,6 +305,7 @@ fn axis_section(a: &AxisReport) -> String {
                 label: "measured",
                 points: fr.iter().map(|p| (p.frequency_hz, db(p.gain))).collect(),
                 color: BLUE,
+                width: 2,
             },
             Line {
                 label: "model",
@@ -215,9 +314,11 @@ fn axis_section(a: &AxisReport) -> String {
                     .map(|p| (p.frequency_hz, db(p.model_gain)))
                     .collect(),
                 color: RED,
+                width: 2,
             },
         ],
         &[(a.frequency_hz, "fitted f_n", GREEN)],
+        &[],
     ));
     h.push_str(&chart(
         "phase",
@@ -228,6 +329,7 @@ fn axis_section(a: &AxisReport) -> String {
                 label: "measured",
                 points: fr.iter().map(|p| (p.frequency_hz, p.phase_deg)).collect(),
                 color: BLUE,
+                width: 2,
             },
             Line {
                 label: "model",
@@ -236,9 +338,11 @@ fn axis_section(a: &AxisReport) -> String {
                     .map(|p| (p.frequency_hz, p.model_phase_deg))
                     .collect(),
                 color: RED,
+                width: 2,
             },
         ],
         &[(a.frequency_hz, "fitted f_n", GREEN)],
+        &[],
     ));
     h.push_str(&chart(
         "coherence",
@@ -248,7 +352,9 @@ fn axis_section(a: &AxisReport) -> String {
             label: "coherence",
             points: fr.iter().map(|p| (p.frequency_hz, p.coherence)).collect(),
             color: BLUE,
+            width: 2,
         }],
+        &[],
         &[],
     ));
     let mut v = vec![(a.frequency_hz, "fitted f_n", GREEN)];
@@ -263,8 +369,10 @@ fn axis_section(a: &AxisReport) -> String {
             label: "PSD",
             points: a.psd.iter().map(|p| (p[0], p[1])).collect(),
             color: BLUE,
+            width: 2,
         }],
         &v,
+        &[],
     ));
     h.push_str(&chart(
         "residual over time (measured − model)",
@@ -274,7 +382,9 @@ fn axis_section(a: &AxisReport) -> String {
             label: "residual",
             points: a.residual.iter().map(|p| (p[0], p[1])).collect(),
             color: BLUE,
+            width: 2,
         }],
+        &[],
         &[],
     ));
     h
