@@ -7,9 +7,7 @@
 use std::path::{Path, PathBuf};
 
 use assert_cmd::Command;
-use hfbf_gcode::diag::{self, Channel, DiagData, Diagnosis, Recorded};
-use hfbf_gcode::model::{SimOptions, VirtualPrinter};
-use hfbf_gcode::plan::{self, PlanError, Sample};
+use hfbf_gcode::diag::{self, synth, Channel, DiagData, Diagnosis, Recorded};
 use hfbf_gcode::profile::{Effect, Profile};
 
 fn root() -> PathBuf {
@@ -20,57 +18,9 @@ fn profile(name: &str) -> Profile {
     Profile::from_file(&root().join("machine-profiles").join(name)).expect("bundled profile")
 }
 
-/// Planned x/y of `gcode` at `rate_hz`, from `skip_s` for `seconds`.
-fn planned(gcode: &str, p: &Profile, rate_hz: f64, skip_s: f64, seconds: f64) -> [Vec<f64>; 2] {
-    let mut p = p.clone();
-    p.sample_time_s = 1.0 / rate_hz;
-    let bytes = std::fs::read(root().join("gcode-samples").join(gcode)).expect("sample");
-    let mut xy: [Vec<f64>; 2] = [Vec::new(), Vec::new()];
-    let (k0, k1) = (
-        (skip_s * rate_hz) as usize,
-        ((skip_s + seconds) * rate_hz) as usize,
-    );
-    let mut k = 0usize;
-    plan::plan_reader(&bytes[..], &p, |s: &Sample| -> Result<(), PlanError> {
-        if k >= k0 && k < k1 {
-            xy[0].push(s.pos[0]);
-            xy[1].push(s.pos[1]);
-        }
-        k += 1;
-        Ok(())
-    })
-    .expect("plans");
-    xy
-}
-
 /// Measured position and acceleration (mean of the left and right limits) per axis.
 fn run(plant: &Profile, rate_hz: f64, cmd: &[Vec<f64>; 2]) -> ([Vec<f64>; 2], [Vec<f64>; 2]) {
-    let mut pr =
-        VirtualPrinter::new(&plant.axes, 1.0 / rate_hz, SimOptions::default()).expect("plant");
-    let u: Vec<[f64; 2]> = cmd[0].iter().zip(&cmd[1]).map(|(&x, &y)| [x, y]).collect();
-    let tr = pr.simulate_trace(&u).expect("simulates");
-    let split = |v: &[[f64; 2]]| -> [Vec<f64>; 2] {
-        [
-            v.iter().map(|q| q[0]).collect(),
-            v.iter().map(|q| q[1]).collect(),
-        ]
-    };
-    (split(&tr.position_mm), split(&tr.acceleration_mm_s2))
-}
-
-/// Deterministic Gaussian noise (xorshift64* and Box–Muller).
-struct Noise(u64);
-impl Noise {
-    fn gauss(&mut self) -> f64 {
-        let mut u = || {
-            self.0 ^= self.0 >> 12;
-            self.0 ^= self.0 << 25;
-            self.0 ^= self.0 >> 27;
-            ((self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-        };
-        let (a, b) = (u(), u());
-        (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()
-    }
+    synth::run(plant, rate_hz, cmd).expect("simulates")
 }
 
 fn rms(v: &[f64]) -> f64 {
@@ -115,69 +65,20 @@ impl Case {
     /// The profile, the recording, and each axis' noise RMS.
     fn make(&self) -> (Profile, DiagData, [f64; 2]) {
         let base = profile(self.profile);
-        let mut plant = base.clone();
-        for &(a, e) in &self.hidden {
-            if a == 0 {
-                plant.axes.x.effects.push(e);
-            } else {
-                plant.axes.y.effects.push(e);
-            }
-        }
-        let cmd = planned(self.gcode, &base, self.rate_hz, self.skip_s, self.seconds);
-        let (pos, acc) = run(&plant, self.rate_hz, &cmd);
-        let pick = |p: [Vec<f64>; 2], a: [Vec<f64>; 2]| match self.channel {
-            Channel::Pos => p,
-            Channel::Acc => a,
-        };
-        let truth = pick(pos, acc);
-        let noise: [f64; 2] = if self.hidden.is_empty() {
-            std::array::from_fn(|a| {
-                let m = truth[a].iter().sum::<f64>() / truth[a].len() as f64;
-                let c: Vec<f64> = truth[a].iter().map(|v| v - m).collect();
-                self.ratio * rms(&c)
-            })
-        } else {
-            let (p0, a0) = run(&base, self.rate_hz, &cmd);
-            let nominal = pick(p0, a0);
-            let c: Vec<f64> = self
-                .hidden
-                .iter()
-                .map(|&(a, _)| {
-                    let d: Vec<f64> = truth[a]
-                        .iter()
-                        .zip(&nominal[a])
-                        .map(|(x, y)| x - y)
-                        .collect();
-                    rms(&d)
-                })
-                .collect();
-            let sigma = c.iter().cloned().fold(0.0, f64::max) / self.ratio;
-            [sigma, sigma]
-        };
-        let mut rng = Noise(self.seed * 7919 + 17);
-        let bias = match self.channel {
-            Channel::Acc => self.bias,
-            Channel::Pos => [0.0, 0.0],
-        };
-        let meas: [Option<Recorded>; 2] = std::array::from_fn(|a| {
-            Some(Recorded {
-                channel: self.channel,
-                values: truth[a]
-                    .iter()
-                    .map(|v| v + bias[a] + noise[a] * rng.gauss())
-                    .collect(),
-            })
-        });
-        let data = DiagData {
-            file: format!("{} (simulated)", self.gcode),
-            ts_s: 1.0 / self.rate_hz,
+        let gcode = std::fs::read(root().join("gcode-samples").join(self.gcode)).expect("sample");
+        let c = synth::Concealed {
+            rate_hz: self.rate_hz,
+            skip_s: self.skip_s,
+            seconds: self.seconds,
             t0_s: self.t0_s,
-            cmd_mm: cmd,
-            has_cmd: [true, true],
-            meas,
-            clock_from_data: false,
-            command: "planned".into(),
+            channel: self.channel,
+            hidden: self.hidden.clone(),
+            ratio: self.ratio,
+            bias: self.bias,
+            seed: self.seed,
         };
+        let (mut data, noise) = synth::recording(&gcode, &base, &c).expect("synthesises");
+        data.file = format!("{} (simulated)", self.gcode);
         (base, data, noise)
     }
 }
@@ -656,4 +557,63 @@ fn bad_inputs_get_clear_messages() {
     write_recording(&r, &data);
     let e = diagnose(&r);
     assert!(e.contains("calibrate fit") && e.contains("far off"), "{e}");
+}
+
+#[test]
+fn klipper_accelerometer_log_of_a_print_with_its_gcode() {
+    // A Klipper ACCELEROMETER_MEASURE log (1.6 kHz, a rotated sensor on its side, gravity,
+    // counts, jitter, host clock 700 s in, the print starting 2.3 s into the log) of the
+    // whole vase print on a plant with hidden friction on y: the command comes from the
+    // G-code, the clock offset and the sensor's orientation from the data.
+    let base = profile("prusa-mk3s.json");
+    let gcode_path = root().join("gcode-samples/vase-spiral.gcode");
+    let gcode = std::fs::read(&gcode_path).unwrap();
+    let rate = 1600.0;
+    let cmd = synth::planned(&gcode, &base, rate, 0.0, 1e9).unwrap();
+    let mut plant = base.clone();
+    plant
+        .axes
+        .y
+        .effects
+        .push(Effect::CoulombFriction { force: 60.0 });
+    let (_, acc) = run(&plant, rate, &cmd);
+    let (_, acc0) = run(&base, rate, &cmd);
+    let c: Vec<f64> = acc[1].iter().zip(&acc0[1]).map(|(a, b)| a - b).collect();
+    let noise = rms(&c) / 0.6;
+    let ts = 1.0 / rate;
+    let pad = (2.3 / ts) as usize;
+    let mut xy = vec![[0.0; 2]; pad];
+    xy.extend(acc[0].iter().zip(&acc[1]).map(|(&x, &y)| [x, y]));
+    xy.extend(std::iter::repeat_n([0.0; 2], (1.0 / ts) as usize));
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("adxl345-print.csv");
+    std::fs::write(
+        &log,
+        hfbf_gcode::calib::synth::sensor_text(700.0, ts, &xy, noise, 5),
+    )
+    .unwrap();
+    let json = dir.path().join("d.json");
+    Command::cargo_bin("hfbf-gcode")
+        .unwrap()
+        .args(["diagnose", "-q", "--profile"])
+        .arg(root().join("machine-profiles/prusa-mk3s.json"))
+        .arg("--recording")
+        .arg(&log)
+        .arg("--gcode")
+        .arg(&gcode_path)
+        .arg(format!("--json={}", json.display()))
+        .assert()
+        .success();
+    let d: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let y = &d["axes"]["y"];
+    assert_eq!(y["findings"][0]["effect"], "coulomb_friction", "{d}");
+    let force = y["findings"][0]["parameters"]["force"].as_f64().unwrap();
+    assert!((force / 60.0 - 1.0).abs() < 0.2, "{force} mN");
+    assert_eq!(
+        d["axes"]["x"]["findings"].as_array().map(|a| a.len()),
+        Some(0),
+        "{d}"
+    );
+    assert!((d["t_start_s"].as_f64().unwrap() - 700.0).abs() < 0.01);
 }

@@ -32,8 +32,12 @@ const HOLD_OUT_EVERY: usize = 4;
 const MIN_VALIDATION_GAIN: f64 = 10.0;
 /// Acceptance: contribution RMS relative to the noise RMS.
 const MIN_CONTRIBUTION: f64 = 0.05;
+/// The same for a Klipper log, whose command is aligned from the data and whose samples
+/// are re-timed from a jittered clock: those steps leave motion-correlated errors of a few
+/// tenths of the noise that a small effect would otherwise "explain".
+const MIN_CONTRIBUTION_ALIGNED: f64 = 0.3;
 /// Candidates fitted in full per round (best linearised gains first).
-const FULL_FITS: usize = 3;
+const FULL_FITS: usize = 2;
 /// Most findings per axis.
 const MAX_FINDINGS: usize = 4;
 /// Below this variance accounted for (with a residual well above the noise) the profile's
@@ -745,11 +749,40 @@ fn try_candidate(
     let other = 1 - p.a;
     let kind = sc.kind;
     let build = move |t: &[f64]| vec![kind.effect(t, other)];
-    let start = sc
-        .jac
-        .as_ref()
-        .map(|c| (current.sim.clone(), vec![c.clone()]));
-    let iters = if kind == Kind::Mode { 12 } else { 10 };
+    let start = match &sc.jac {
+        Some(c) => Some((current.sim.clone(), vec![c.clone()])),
+        None => {
+            // The scan's first-order start must beat the current model in full before a
+            // fit is spent on it; its Jacobian is formed beside that check.
+            let (y0, cols) = rayon::join(
+                || p.eval(&build(&sc.theta0)),
+                || {
+                    (0..sc.theta0.len())
+                        .into_par_iter()
+                        .map(|j| {
+                            let mut t = sc.theta0.clone();
+                            t[j] += sc.bounds.h[j];
+                            p.eval(&build(&t))
+                        })
+                        .collect::<Result<Vec<_>, ModelError>>()
+                },
+            );
+            let y0 = y0?;
+            if stats(p.meas, &y0, p.split).rss_fit >= current.stats.rss_fit {
+                return Ok(Trial::none(kind));
+            }
+            let jac = cols?
+                .into_iter()
+                .zip(&sc.bounds.h)
+                .map(|(mut c, h)| {
+                    c.iter_mut().zip(&y0).for_each(|(v, b)| *v = (*v - b) / h);
+                    c
+                })
+                .collect();
+            Some((y0, jac))
+        }
+    };
+    let iters = if kind == Kind::Mode { 8 } else { 10 };
     let fitted = levenberg_marquardt(p, &build, &sc.theta0, &sc.bounds, iters, start)?;
     if kind != Kind::Mode && fitted.theta[0] == 0.0 {
         return Ok(Trial::none(kind));
@@ -790,7 +823,7 @@ impl Trial {
     }
 
     /// `None` if accepted, else why not.
-    fn rejection(&self, noise: f64) -> Option<String> {
+    fn rejection(&self, noise: f64, min_contribution: f64) -> Option<String> {
         if self.fitted.is_none() {
             return Some("its best fit is zero (or of the wrong sign)".into());
         }
@@ -806,7 +839,7 @@ impl Trial {
                 self.validation_gain
             ));
         }
-        if self.contribution_rms < MIN_CONTRIBUTION * noise {
+        if self.contribution_rms < min_contribution * noise {
             return Some(format!(
                 "too small to be physics ({:.3} of the noise RMS)",
                 self.contribution_rms / noise
@@ -902,6 +935,12 @@ pub(crate) fn diagnose_axis(
         stats: st0,
     };
     let mut rejected = Vec::new();
+    let mut negligible: Vec<Kind> = Vec::new();
+    let min_contribution = if data.clock_from_data {
+        MIN_CONTRIBUTION_ALIGNED
+    } else {
+        MIN_CONTRIBUTION
+    };
     let mut problem = p0;
     while accepted.len() < MAX_FINDINGS {
         let todo: Vec<Kind> = kinds
@@ -915,6 +954,10 @@ pub(crate) fn diagnose_axis(
         // Screen everything; fit in full the few the linearised model ranks first (whose
         // linearised gain is at least a quarter of their penalty: the linearisation of
         // friction or backlash can understate them).
+        let todo: Vec<Kind> = todo
+            .into_iter()
+            .filter(|k| negligible.iter().all(|n| n != k))
+            .collect();
         let mut screens: Vec<Screen> = todo
             .par_iter()
             .map(|&k| screen(&problem, k, &current, &sc))
@@ -923,6 +966,14 @@ pub(crate) fn diagnose_axis(
             .flatten()
             .collect();
         let var = (noise * noise).max(1e-300);
+        // A candidate that explains almost nothing now will not after a finding is added:
+        // it is not screened again.
+        negligible.extend(
+            screens
+                .iter()
+                .filter(|s| s.predicted / var < 0.1 * s.penalty)
+                .map(|s| s.kind),
+        );
         screens.sort_by(|x, y| {
             (y.predicted / var - y.penalty).total_cmp(&(x.predicted / var - x.penalty))
         });
@@ -952,16 +1003,29 @@ pub(crate) fn diagnose_axis(
         }
         let best = trials
             .iter()
-            .filter(|t| t.rejection(noise).is_none())
+            .filter(|t| t.rejection(noise, min_contribution).is_none())
             .max_by(|x, y| x.bic_gain.total_cmp(&y.bic_gain))
             .cloned();
-        rejected = trials
+        rejected = kinds
             .iter()
-            .filter_map(|t| {
-                t.rejection(noise).map(|reason| Rejected {
-                    effect: t.kind.name(),
+            .filter(|k| !accepted.iter().any(|(a, _, _)| a == *k))
+            .filter(|k| best.as_ref().is_none_or(|b| b.kind != **k))
+            .map(|&k| {
+                let reason = if let Some(t) = trials.iter().find(|t| t.kind == k) {
+                    t.rejection(noise, min_contribution).unwrap_or_else(|| "a better candidate was taken".into())
+                } else if let Some(s) = screens.iter().find(|s| s.kind == k) {
+                    format!(
+                        "its linearised gain ({:.1} noise variances) is below what the information criterion asks ({:.1})",
+                        s.predicted / var,
+                        s.penalty
+                    )
+                } else {
+                    "explains nothing here (screened out earlier, or no start for it)".into()
+                };
+                Rejected {
+                    effect: k.name(),
                     reason,
-                })
+                }
             })
             .collect();
         let Some(best) = best else { break };

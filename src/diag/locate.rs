@@ -158,9 +158,9 @@ pub(crate) fn windows(
             let share = energy[b0..=b1].iter().sum::<f64>() / total;
             let mut tags = Vec::new();
             let mut words = Vec::new();
-            // Reversal: the commanded velocity changes sign (ignoring |v| < 1 mm/s),
-            // looking one block either side.
-            let (rlo, rhi) = (lo.saturating_sub(block), (hi + block).min(n));
+            // Reversal: the commanded velocity changes sign (ignoring |v| < 1 mm/s), from
+            // three blocks before (what rings after it shows late) to one block after.
+            let (rlo, rhi) = (lo.saturating_sub(3 * block), (hi + block).min(n));
             let mut sign = 0.0;
             let mut reversal = None;
             for k in rlo..rhi {
@@ -175,6 +175,16 @@ pub(crate) fn windows(
             if let Some(at) = reversal {
                 tags.push("velocity_reversal");
                 words.push(format!("velocity reversal of {name} at {at:.1} mm"));
+            } else {
+                // A start or a stop: moving (|v| > 1 mm/s) and at rest (|v| < 0.05 mm/s)
+                // both in the same span.
+                let (slo, shi) = (rlo, rhi);
+                let moving = (slo..shi).any(|k| va[k].abs() > 1.0);
+                let resting = (slo..shi).any(|k| va[k].abs() < 0.05);
+                if moving && resting {
+                    tags.push("start_stop");
+                    words.push(format!("{name} starting or stopping"));
+                }
             }
             let vmax = (lo..hi).map(|k| va[k].abs()).fold(0.0, f64::max);
             if motion.v_pct80 > 0.0 && vmax >= motion.v_pct80 {

@@ -13,6 +13,7 @@ pub mod engine;
 pub mod explain;
 pub mod load;
 pub mod locate;
+pub mod synth;
 
 use serde::Serialize;
 
@@ -73,7 +74,7 @@ pub struct MismatchWindow {
     pub residual_share: f64,
     /// What the motion does there, in words.
     pub condition: String,
-    /// The same as tags: `velocity_reversal`, `high_speed`, `high_acceleration`,
+    /// The same as tags: `velocity_reversal`, `start_stop`, `high_speed`, `high_acceleration`,
     /// `far_from_origin`, `other_axis_moving`, `frequency_band`.
     pub conditions: Vec<&'static str>,
 }

@@ -22,7 +22,9 @@ pub(crate) struct Line<'a> {
 }
 
 /// An SVG line chart (900 × 300) of `lines`, with labelled vertical markers `vlines` and
-/// light shaded x spans `spans` (x0, x1) behind the lines. Empty when nothing is finite.
+/// light shaded x spans `spans` (x0, x1) behind the lines. The legend goes to the corner
+/// where it hides the least, with room made above the data when every corner is taken.
+/// Empty when nothing is finite.
 pub(crate) fn chart(
     title: &str,
     x_desc: &str,
@@ -57,12 +59,15 @@ pub(crate) fn chart(
             x1 = x0 + 1.0;
         }
         let pad = ((y1 - y0) * 0.05).max(1e-9);
+        let (ylo, mut yhi) = (y0 - pad, y1 + pad);
+        let (position, headroom) = legend_place(lines, vlines, (x0, x1), (ylo, yhi));
+        yhi += headroom * (yhi - ylo);
         let Ok(mut c) = ChartBuilder::on(&root)
             .caption(title, ("sans-serif", 18))
             .margin(10)
             .x_label_area_size(35)
             .y_label_area_size(70)
-            .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
+            .build_cartesian_2d(x0..x1, ylo..yhi)
         else {
             return String::new();
         };
@@ -73,29 +78,28 @@ pub(crate) fn chart(
             let (a, b) = (a.min(b), a.max(b));
             let grow = ((min_w - (b - a)) / 2.0).max(0.0);
             let (a, b) = ((a - grow).max(x0), (b + grow).min(x1));
-            (b > a)
-                .then(|| Rectangle::new([(a, y0 - pad), (b, y1 + pad)], ORANGE.mix(0.18).filled()))
+            (b > a).then(|| Rectangle::new([(a, ylo), (b, yhi)], ORANGE.mix(0.18).filled()))
         }));
         for l in lines {
-            let color = l.color;
+            let (color, width) = (l.color, l.width);
             if let Ok(s) = c.draw_series(LineSeries::new(
                 l.points.iter().cloned(),
-                color.stroke_width(l.width),
+                color.stroke_width(width),
             )) {
-                s.label(l.label)
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+                s.label(l.label).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(width))
+                });
             }
         }
         for &(x, label, color) in vlines {
             if let Ok(s) = c.draw_series(LineSeries::new(
-                vec![(x, y0 - pad), (x, y1 + pad)],
+                vec![(x, ylo), (x, yhi)],
                 color.stroke_width(1),
             )) {
                 s.label(label)
                     .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
             }
         }
-        let position = legend_corner(&c, lines, vlines);
         let _ = c
             .configure_series_labels()
             .position(position)
@@ -107,15 +111,15 @@ pub(crate) fn chart(
     svg
 }
 
-/// The corner of the plotting area where the legend covers the fewest drawn points.
-fn legend_corner<DB: DrawingBackend>(
-    c: &ChartContext<
-        DB,
-        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
-    >,
+/// Where the legend of a [`chart`] goes: the corner of the plotting area (about 810 × 220
+/// px) where its box covers the fewest drawn points, and how much to raise the top of the
+/// y range (as a fraction of it) when even that corner is crowded.
+fn legend_place(
     lines: &[Line],
     vlines: &[(f64, &str, RGBColor)],
-) -> SeriesLabelPosition {
+    (x0, x1): (f64, f64),
+    (y0, y1): (f64, f64),
+) -> (SeriesLabelPosition, f64) {
     let labels: Vec<&str> = lines
         .iter()
         .map(|l| l.label)
@@ -126,25 +130,28 @@ fn legend_corner<DB: DrawingBackend>(
         .iter()
         .map(|s| {
             font.box_size(s)
-                .map(|b| b.0 as i32)
-                .unwrap_or(7 * s.chars().count() as i32)
+                .map(|b| b.0 as f64)
+                .unwrap_or(7.0 * s.chars().count() as f64)
         })
-        .max()
-        .unwrap_or(0);
-    // The legend box as plotters lays it out: 30 px of sample line, 10 px margins,
-    // 5 px from the area's edge.
-    let (w, h) = (text_w + 50, 15 * labels.len() as i32 + 20);
-    let (xr, yr) = c.plotting_area().get_pixel_range();
-    let (aw, ah) = (xr.end - xr.start, yr.end - yr.start);
+        .fold(0.0, f64::max);
+    // The legend box as plotters lays it out: 30 px of sample line, 10 px margins, 5 px
+    // from the area's edge.
+    let (aw, ah) = (810.0, 220.0);
+    let (w, h) = (text_w + 50.0, 15.0 * labels.len() as f64 + 20.0);
     let corners = [
-        (SeriesLabelPosition::UpperRight, aw - w - 5, 5),
-        (SeriesLabelPosition::UpperLeft, 5, 5),
-        (SeriesLabelPosition::LowerRight, aw - w - 5, ah - h - 5),
-        (SeriesLabelPosition::LowerLeft, 5, ah - h - 5),
+        (SeriesLabelPosition::UpperRight, aw - w - 5.0, 5.0),
+        (SeriesLabelPosition::UpperLeft, 5.0, 5.0),
+        (SeriesLabelPosition::LowerRight, aw - w - 5.0, ah - h - 5.0),
+        (SeriesLabelPosition::LowerLeft, 5.0, ah - h - 5.0),
     ];
+    let to_px = |p: &(f64, f64)| {
+        (
+            (p.0 - x0) / (x1 - x0) * aw,
+            (1.0 - (p.1 - y0) / (y1 - y0)) * ah,
+        )
+    };
     let mut hits = [0usize; 4];
-    let mut count = |p: (i32, i32)| {
-        let (px, py) = (p.0 - xr.start, p.1 - yr.start);
+    let mut count = |(px, py): (f64, f64)| {
         for (k, &(_, bx, by)) in corners.iter().enumerate() {
             if px >= bx && px <= bx + w && py >= by && py <= by + h {
                 hits[k] += 1;
@@ -152,29 +159,26 @@ fn legend_corner<DB: DrawingBackend>(
         }
     };
     for l in lines {
-        let pts: Vec<(i32, i32)> = l
+        let pts: Vec<(f64, f64)> = l
             .points
             .iter()
             .filter(|p| p.0.is_finite() && p.1.is_finite())
-            .map(|p| c.backend_coord(p))
+            .map(to_px)
             .collect();
         for (i, &p) in pts.iter().enumerate() {
             count(p);
-            // Segments are followed every few pixels, so long ones count too.
+            // Segments are followed every few pixels, so that long ones count too.
             if let Some(&q) = pts.get(i + 1) {
-                let steps = ((q.0 - p.0).abs().max((q.1 - p.1).abs()) / 4).min(400);
+                let steps = ((q.0 - p.0).abs().max((q.1 - p.1).abs()) / 4.0).min(400.0) as usize;
                 for s in 1..steps {
                     let f = s as f64 / steps as f64;
-                    count((
-                        p.0 + ((q.0 - p.0) as f64 * f) as i32,
-                        p.1 + ((q.1 - p.1) as f64 * f) as i32,
-                    ));
+                    count((p.0 + (q.0 - p.0) * f, p.1 + (q.1 - p.1) * f));
                 }
             }
         }
     }
     for &(x, _, _) in vlines {
-        let px = c.backend_coord(&(x, 0.0)).0 - xr.start;
+        let px = to_px(&(x, y0)).0;
         for (k, &(_, bx, _)) in corners.iter().enumerate() {
             if px >= bx && px <= bx + w {
                 hits[k] += 1000;
@@ -182,10 +186,21 @@ fn legend_corner<DB: DrawingBackend>(
         }
     }
     let best = (0..4).min_by_key(|&k| hits[k]).unwrap_or(0);
-    corners
+    if hits[best] > 3 && h + 10.0 < 0.4 * ah {
+        // Raise the top so that the data stays below the legend box.
+        let frac = (h + 10.0) / (ah - h - 10.0);
+        let pos = if hits[0] <= hits[1] || hits[1] >= 1000 {
+            SeriesLabelPosition::UpperRight
+        } else {
+            SeriesLabelPosition::UpperLeft
+        };
+        return (pos, frac);
+    }
+    let pos = corners
         .into_iter()
         .nth(best)
-        .map_or(SeriesLabelPosition::UpperRight, |c| c.0)
+        .map_or(SeriesLabelPosition::UpperRight, |c| c.0);
+    (pos, 0.0)
 }
 
 fn esc(s: &str) -> String {

@@ -113,13 +113,11 @@ fn block_rms(a: &AxisDiagnosis, sim: &[f64], block: usize) -> Vec<(f64, f64)> {
     while i < n {
         let j = (i + block).min(n);
         let (mut s, mut c) = (0.0, 0usize);
-        for k in i..j {
-            if p.used.get(k).copied().unwrap_or(true) {
-                let r = p.measured[k] - sim[k];
-                if r.is_finite() {
-                    s += r * r;
-                    c += 1;
-                }
+        let compared = (i..j).filter(|&k| p.used.get(k).copied().unwrap_or(true));
+        for r in compared.map(|k| p.measured[k] - sim[k]) {
+            if r.is_finite() {
+                s += r * r;
+                c += 1;
             }
         }
         if c > 0 {
@@ -180,22 +178,27 @@ fn summary(d: &Diagnosis, a: &AxisDiagnosis) -> String {
         "channel",
         format!("{} ({}), in {u}", esc(a.channel), channel_name(a.channel)),
     ));
-    let gain = if a.residual_rms_before > 0.0 {
+    let rms = if a.findings.is_empty() {
         format!(
-            " ({:.1} % lower)",
-            100.0 * (1.0 - a.residual_rms_after / a.residual_rms_before)
+            "<b>{}</b> {u} <span class=\"small\">(profile alone, all compared samples; no finding changes it)</span>",
+            num(a.residual_rms_before, 4)
         )
     } else {
-        String::new()
-    };
-    h.push_str(&row(
-        "residual RMS",
+        let lower = if a.residual_rms_before > 0.0 {
+            format!(
+                " ({:.1} % lower)",
+                100.0 * (1.0 - a.residual_rms_after / a.residual_rms_before)
+            )
+        } else {
+            String::new()
+        };
         format!(
-            "{} → <b>{}</b> {u}{gain} <span class=\"small\">(profile alone → with the findings; all compared samples)</span>",
+            "{} → <b>{}</b> {u}{lower} <span class=\"small\">(profile alone → with the findings; all compared samples)</span>",
             num(a.residual_rms_before, 4),
             num(a.residual_rms_after, 4)
-        ),
-    ));
+        )
+    };
+    h.push_str(&row("residual RMS", rms));
     h.push_str(&row(
         "sensor noise floor",
         format!(
@@ -235,7 +238,7 @@ fn findings(a: &AxisDiagnosis) -> String {
         ));
         for (i, f) in a.findings.iter().enumerate() {
             h.push_str(&format!(
-                "<tr><td>{}</td><td><b>{}</b></td><td>{}</td><td>{} → {}</td><td>{}<br><span class=\"small\">BIC gain {} nats</span></td><td>{}</td></tr>\n",
+                "<tr><td>{}</td><td><b>{}</b></td><td>{}</td><td class=\"nw\">{} → {}</td><td>{}<br><span class=\"small\">BIC gain {} nats</span></td><td>{}</td></tr>\n",
                 i + 1,
                 esc(f.effect),
                 esc(&parameters(f)),
@@ -273,7 +276,7 @@ fn windows_table(a: &AxisDiagnosis, dec: usize) -> String {
     );
     for (i, w) in a.mismatch_windows.iter().enumerate() {
         h.push_str(&format!(
-            "<tr><td>{}</td><td>{:.dec$}–{:.dec$}</td><td>{:.1} %</td><td>{}</td></tr>\n",
+            "<tr><td>{}</td><td class=\"nw\">{:.dec$}–{:.dec$}</td><td>{:.1} %</td><td>{}</td></tr>\n",
             i + 1,
             w.t_start,
             w.t_end,
@@ -340,7 +343,7 @@ fn overview(d: &Diagnosis, a: &AxisDiagnosis) -> String {
     let mut h = String::new();
     h.push_str(&format!(
         "<h3>Residual over the recording</h3>\n<p class=\"small\">The RMS of measured − simulated over each block of compared samples{}; \
-         the grey line is the sensor noise floor{}.</p>\n",
+         the black line is the sensor noise floor{}.</p>\n",
         if a.findings.is_empty() {
             ""
         } else {
@@ -477,7 +480,7 @@ pub fn page(d: &Diagnosis) -> String {
         "<!doctype html><html><head><meta charset=\"utf-8\"><title>hfbf-gcode diagnosis</title>\
          <style>body{font-family:sans-serif;max-width:960px;margin:auto}table{border-collapse:collapse;margin:6px 0}\
          th,td{border:1px solid #ccc;padding:4px 8px;text-align:left;vertical-align:top}th{background:#f4f4f4}\
-         .small{font-size:85%;color:#555}.none{font-weight:bold;color:#2c7a2c}.fig svg{max-width:100%;height:auto}</style>\
+         .small{font-size:85%;color:#555}.none{font-weight:bold;color:#2c7a2c}.fig svg{max-width:100%;height:auto}.nw{white-space:nowrap}</style>\
          </head><body>\n",
     );
     let dec = time_decimals(d.sample_rate_hz);
@@ -498,4 +501,160 @@ pub fn page(d: &Diagnosis) -> String {
     }
     h.push_str("</body></html>\n");
     h
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::diag::{PlotSignals, Rejected};
+
+    fn axis(findings: bool) -> AxisDiagnosis {
+        let n = 3000;
+        let ts = 1e-3;
+        let t_s: Vec<f64> = (0..n).map(|k| k as f64 * ts).collect();
+        let measured: Vec<f64> = t_s
+            .iter()
+            .map(|t| 1000.0 * (40.0 * t).sin() + 30.0 * (313.0 * t).sin())
+            .collect();
+        let before: Vec<f64> = t_s.iter().map(|t| 1000.0 * (40.0 * t).sin()).collect();
+        let after: Vec<f64> = measured.iter().map(|m| m - 1.0).collect();
+        AxisDiagnosis {
+            axis: "x",
+            channel: "acc",
+            residual_rms_before: 21.2,
+            residual_rms_after: if findings { 10.1 } else { 21.2 },
+            noise_rms: 10.0,
+            sensor_bias: 0.5,
+            mismatch_windows: if findings {
+                vec![
+                    MismatchWindow {
+                        t_start: 1.2,
+                        t_end: 1.25,
+                        residual_share: 0.12,
+                        condition: "velocity reversal of x at 10.0 mm <&>".into(),
+                        conditions: vec!["velocity_reversal"],
+                    },
+                    MismatchWindow {
+                        t_start: 2.0,
+                        t_end: 2.1,
+                        residual_share: 0.08,
+                        condition: "high speed (up to 300 mm/s)".into(),
+                        conditions: vec!["high_speed"],
+                    },
+                ]
+            } else {
+                Vec::new()
+            },
+            shared_condition: "at velocity reversals of x (60 %)".into(),
+            findings: if findings {
+                vec![Finding {
+                    effect: "coulomb_friction",
+                    parameters: serde_json::json!({ "force": 50.0 }),
+                    residual_rms_after: 10.1,
+                    validation_rms_before: 21.0,
+                    validation_rms_after: 10.2,
+                    explanation: "Coulomb friction of 50 mN opposes every motion of x.".into(),
+                    contribution_rms: 18.0,
+                    bic_gain: 420.0,
+                    as_effect: Effect::CoulombFriction { force: 50.0 },
+                }]
+            } else {
+                Vec::new()
+            },
+            rejected: vec![Rejected {
+                effect: "backlash",
+                reason: "not supported by the information criterion (BIC gain -8.8)".into(),
+            }],
+            samples: [n, 2250, 750],
+            plot: PlotSignals {
+                used: vec![true; n],
+                t_s,
+                measured,
+                before,
+                after,
+            },
+        }
+    }
+
+    fn diagnosis(findings: bool) -> Diagnosis {
+        Diagnosis {
+            recording: "rec<1>.csv".into(),
+            command: "the recording's cmd columns".into(),
+            sample_rate_hz: 1000.0,
+            t_start_s: 0.0,
+            axes: vec![axis(findings)],
+        }
+    }
+
+    #[test]
+    fn page_shows_findings_windows_and_charts() {
+        let h = page(&diagnosis(true));
+        assert!(h.starts_with("<!doctype html>"));
+        assert!(h.contains("<svg"));
+        // Overview, and signal + residual zooms of the two windows.
+        assert_eq!(h.matches("<svg").count(), 5);
+        assert!(h.contains("coulomb_friction"));
+        assert!(h.contains("force 50.0 mN"));
+        assert!(h.contains("21.00 → 10.20"));
+        assert!(h.contains("1.200–1.250"));
+        assert!(h.contains("12.0 %"));
+        assert!(h.contains("backlash"));
+        // The shaded windows: translucent filled rectangles.
+        assert!(h.contains("<rect") && h.contains("opacity=\"0.18\""));
+        assert!(h.contains("simulated before (profile)"));
+        assert!(h.contains("simulated after (with findings)"));
+        // Text is escaped.
+        assert!(h.contains("rec&lt;1&gt;.csv"));
+        assert!(h.contains("10.0 mm &lt;&amp;&gt;"));
+        assert!(!h.contains("rec<1>"));
+    }
+
+    #[test]
+    fn page_without_findings_says_so() {
+        let h = page(&diagnosis(false));
+        assert!(h.contains("<svg"));
+        assert!(h.contains("No finding: the profile explains this axis down to the sensor noise"));
+        assert!(!h.contains("simulated after"));
+        assert_eq!(h.matches("<svg").count(), 1);
+    }
+
+    #[test]
+    fn plots_stay_small_for_long_recordings() {
+        let n = 600_000;
+        let mut d = diagnosis(true);
+        let a = &mut d.axes[0];
+        a.plot.t_s = (0..n).map(|k| k as f64 * 1e-3).collect();
+        a.plot.measured = a.plot.t_s.iter().map(|t| (3.0 * t).sin()).collect();
+        a.plot.before = vec![0.0; n];
+        a.plot.after = a.plot.measured.clone();
+        a.plot.used = vec![true; n];
+        a.mismatch_windows[0].t_start = 100.0;
+        a.mismatch_windows[0].t_end = 160.0;
+        let h = page(&d);
+        assert!(h.len() < 2_000_000, "{} bytes", h.len());
+        for w in window_points_counts(&d.axes[0]) {
+            assert!(w <= MAX_ZOOM_POINTS, "{w}");
+        }
+    }
+
+    fn window_points_counts(a: &AxisDiagnosis) -> Vec<usize> {
+        a.mismatch_windows
+            .iter()
+            .map(|w| {
+                let t = &a.plot.t_s;
+                let lo = t.partition_point(|&x| x < w.t_start);
+                let hi = t.partition_point(|&x| x <= w.t_end);
+                window_points(t, |k| a.plot.measured[k], lo, hi).len()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn numbers_read_well() {
+        assert_eq!(num(83.80469, 4), "83.80");
+        assert_eq!(num(0.0012345, 3), "0.00123");
+        assert_eq!(num(0.0, 3), "0");
+        assert_eq!(num(12345.6, 3), "12346");
+        assert_eq!(num(-0.05664, 4), "-0.05664");
+    }
 }
