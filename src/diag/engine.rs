@@ -656,6 +656,8 @@ struct Screen {
     bounds: Bounds,
     /// The forward-difference sensitivity (one-parameter candidates).
     jac: Option<Vec<f64>>,
+    /// The simulation at `theta0` when it is not the current model's.
+    start_sim: Option<Vec<f64>>,
     penalty: f64,
 }
 
@@ -690,6 +692,7 @@ fn screen(
                 h: vec![1e-3 * f0, 0.02 * z0, 0.02 * mu0],
             },
             jac: None,
+            start_sim: None,
             penalty: 3.0 * nf.ln() + 2.0 * (n_grid as f64).ln(),
         }));
     }
@@ -698,45 +701,90 @@ fn screen(
     let mut t = theta0.clone();
     t[0] += h[0];
     let y = p.eval(&[kind.effect(&t, other)])?;
-    let col: Vec<f64> = y
+    let mut col: Vec<f64> = y
         .iter()
         .zip(&current.sim)
         .map(|(a, b)| (a - b) / h[0])
         .collect();
-    // Centred one-column least squares on the fitted rows (col, meas and sim index alike).
-    let (mut sx, mut sr, mut n) = (0.0, 0.0, 0.0);
-    #[allow(clippy::needless_range_loop)]
-    for k in 0..col.len() {
-        if p.split.class[k] == FIT {
-            sx += col[k];
-            sr += p.meas[k] - current.sim[k];
-            n += 1.0;
+    let (mut step, mut predicted) = line_fit(p, &col, current);
+    // Friction and play act far from linearly at small sizes (a carriage held by the
+    // friction already in the profile hides a small play, and the linearised step can even
+    // have the wrong sign): they are probed at 4, 16 (friction) or up to 256 (play) times the first size too, by
+    // their actual residual, and the best probe starts the fit with its secant.
+    let mut start_sim = None;
+    let mut theta0 = theta0;
+    if matches!(kind, Kind::Friction | Kind::Backlash) {
+        // (Friction is probed less far: the simulator's cost grows with the force.)
+        let sizes: &[f64] = if kind == Kind::Friction {
+            &[4.0, 16.0]
+        } else {
+            &[4.0, 16.0, 64.0, 256.0]
+        };
+        let probes: Vec<(f64, Vec<f64>, Stats)> = sizes
+            .par_iter()
+            .map(|&f| {
+                let t = (f * h[0]).min(hi[0]);
+                let y = p.eval(&[kind.effect(&[t], other)])?;
+                let st = stats(p.meas, &y, p.split);
+                Ok((t, y, st))
+            })
+            .collect::<Result<_, ModelError>>()?;
+        let first = stats(p.meas, &y, p.split);
+        let mut best = (h[0], first.rss_fit);
+        let mut best_sim = None;
+        for (t, y, st) in probes {
+            if st.rss_fit < best.1 {
+                best = (t, st.rss_fit);
+                best_sim = Some(y);
+            }
+        }
+        if let Some(y) = best_sim {
+            col = y
+                .iter()
+                .zip(&current.sim)
+                .map(|(a, b)| (a - b) / best.0)
+                .collect();
+            predicted = (current.stats.rss_fit - best.1).max(0.0);
+            step = best.0;
+            theta0 = vec![best.0];
+            start_sim = Some(y);
+        } else if first.rss_fit < current.stats.rss_fit {
+            predicted = predicted.max(current.stats.rss_fit - first.rss_fit);
+            step = step.max(h[0]);
         }
     }
-    let (mx, mr) = (sx / n, sr / n);
-    let (mut xx, mut xr) = (0.0, 0.0);
-    #[allow(clippy::needless_range_loop)]
-    for k in 0..col.len() {
-        if p.split.class[k] == FIT {
-            let x = col[k] - mx;
-            xx += x * x;
-            xr += x * (p.meas[k] - current.sim[k] - mr);
-        }
+    if start_sim.is_none() && theta0[0] + step <= lo[0] {
+        predicted = 0.0;
     }
-    let step = if xx > 0.0 { xr / xx } else { 0.0 };
-    let predicted = if xx > 0.0 && theta0[0] + step > lo[0] {
-        xr * xr / xx
-    } else {
-        0.0
-    };
     Ok(Some(Screen {
         kind,
         predicted,
         theta0,
         bounds: Bounds { lo, hi, h },
         jac: Some(col),
+        start_sim,
         penalty: nf.ln(),
     }))
+}
+
+/// Centred one-column least squares of the fitted rows' residual on `col`: the step and
+/// the residual energy it removes.
+fn line_fit(p: &Problem, col: &[f64], current: &Fitted) -> (f64, f64) {
+    let rows = || (0..col.len()).filter(|&k| p.split.class[k] == FIT);
+    let n = rows().count().max(1) as f64;
+    let mx = rows().map(|k| col[k]).sum::<f64>() / n;
+    let mr = rows().map(|k| p.meas[k] - current.sim[k]).sum::<f64>() / n;
+    let (mut xx, mut xr) = (0.0, 0.0);
+    for k in rows() {
+        let x = col[k] - mx;
+        xx += x * x;
+        xr += x * (p.meas[k] - current.sim[k] - mr);
+    }
+    if xx > 0.0 {
+        (xr / xx, xr * xr / xx)
+    } else {
+        (0.0, 0.0)
+    }
 }
 
 /// Fits a screened candidate on top of the current model (`p.base`).
@@ -750,7 +798,10 @@ fn try_candidate(
     let kind = sc.kind;
     let build = move |t: &[f64]| vec![kind.effect(t, other)];
     let start = match &sc.jac {
-        Some(c) => Some((current.sim.clone(), vec![c.clone()])),
+        Some(c) => Some((
+            sc.start_sim.clone().unwrap_or_else(|| current.sim.clone()),
+            vec![c.clone()],
+        )),
         None => {
             // The scan's first-order start must beat the current model in full before a
             // fit is spent on it; its Jacobian is formed beside that check.
@@ -966,6 +1017,18 @@ pub(crate) fn diagnose_axis(
             .flatten()
             .collect();
         let var = (noise * noise).max(1e-300);
+        if std::env::var_os("HFBF_DIAG_DEBUG").is_some() {
+            for sc in &screens {
+                eprintln!(
+                    "[diag {name} screen {}] {:>20} predicted {:.1} σ² (penalty {:.1}) from {:?}",
+                    accepted.len(),
+                    sc.kind.name(),
+                    sc.predicted / var,
+                    sc.penalty,
+                    sc.theta0
+                );
+            }
+        }
         // A candidate that explains almost nothing now will not after a finding is added:
         // it is not screened again.
         negligible.extend(

@@ -136,13 +136,20 @@ pub fn recording(
         })
     } else {
         let nominal = pick(run(base, c.rate_hz, &cmd)?);
+        // A recording that starts in motion starts with a transient that `diagnose` skips:
+        // the concealment is measured without its first half second.
+        let from = if c.skip_s > 0.0 {
+            ((0.5 * c.rate_hz) as usize).min(cmd[0].len() / 3)
+        } else {
+            0
+        };
         let largest = c
             .hidden
             .iter()
             .map(|&(a, _)| {
-                let d: Vec<f64> = truth[a]
+                let d: Vec<f64> = truth[a][from..]
                     .iter()
-                    .zip(&nominal[a])
+                    .zip(&nominal[a][from..])
                     .map(|(x, y)| x - y)
                     .collect();
                 rms(&d)
