@@ -410,3 +410,35 @@ fn verify_names_line_column_and_rule_and_tolerates_what_the_original_has() {
             "1 stretched as in the original (passed)",
         ));
 }
+
+#[test]
+fn binary_gcode_is_refused_naming_the_slicer_setting() {
+    // A PrusaSlicer 2.7+ .bgcode file header: magic, version 1, checksum type CRC32.
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("part.bgcode");
+    let mut bytes = b"GCDE".to_vec();
+    bytes.extend_from_slice(&1u32.to_le_bytes());
+    bytes.extend_from_slice(&1u16.to_le_bytes());
+    bytes.extend_from_slice(&[0u8; 64]);
+    std::fs::write(&input, &bytes).unwrap();
+    let out = dir.path().join("shaped.gcode");
+    let assert = bin().arg(&input).arg("-o").arg(&out).assert().failure();
+    let err = String::from_utf8_lossy(&assert.get_output().stderr).to_string();
+    assert!(
+        err.contains("part.bgcode")
+            && err.contains("binary G-code")
+            && err.contains("Supports binary G-code"),
+        "{err}"
+    );
+    assert!(!out.exists(), "nothing may be written");
+    let assert = bin()
+        .arg("plan")
+        .arg(&input)
+        .arg("--json")
+        .assert()
+        .failure();
+    let err = String::from_utf8_lossy(&assert.get_output().stderr).to_string();
+    assert!(err.contains("binary G-code"), "{err}");
+    // The input is untouched.
+    assert_eq!(std::fs::read(&input).unwrap(), bytes);
+}

@@ -158,7 +158,23 @@ impl Write for AtomicFile {
 
 /// Opens an input file with a message naming it.
 pub fn open_input(path: &Path) -> anyhow::Result<File> {
-    File::open(path).with_context(|| format!("cannot open {}", path.display()))
+    use std::io::{Read, Seek};
+    let mut f = File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    // Binary G-code (libbgcode: a file header starting with the magic "GCDE") is not text:
+    // read as G-code it would plan nothing and "shape" into nothing.
+    let mut magic = [0u8; 4];
+    let got = f.read(&mut magic).unwrap_or(0);
+    if got == 4 && &magic == b"GCDE" {
+        anyhow::bail!(
+            "{}: this is binary G-code (.bgcode, it starts with \"GCDE\"), which this tool does not read: \
+             in PrusaSlicer 2.7 or later turn off Printer Settings → General → Firmware → \"Supports binary G-code\" \
+             (binary_gcode = 0) and export the text .gcode again; nothing was written",
+            path.display()
+        );
+    }
+    f.rewind()
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    Ok(f)
 }
 
 /// Refuses an output path that is the input file.
