@@ -5,14 +5,13 @@
 use hfbf_gcode::diag::synth::{recording, Concealed};
 use hfbf_gcode::diag::{diagnose, Channel};
 use hfbf_gcode::profile::{Effect, Profile};
+use hfbf_gcode::report::sim::Noise;
 
-struct Rng(u64);
+/// Uniform draws from the recorder's generator.
+struct Rng(Noise);
 impl Rng {
     fn next(&mut self) -> f64 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        ((self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        self.0.uniform()
     }
     fn range(&mut self, lo: f64, hi: f64) -> f64 {
         lo + (hi - lo) * self.next()
@@ -25,7 +24,9 @@ impl Rng {
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let n: usize = args.get(1).and_then(|v| v.parse().ok()).unwrap_or(16);
-    let mut rng = Rng(args.get(2).and_then(|v| v.parse().ok()).unwrap_or(7) | 1);
+    let mut rng = Rng(Noise(
+        args.get(2).and_then(|v| v.parse().ok()).unwrap_or(7) | 1,
+    ));
     let root = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let cases = [
         ("cube.gcode", "prusa-mk3s.json"),

@@ -1214,7 +1214,7 @@ pub(crate) fn diagnose_axis(
     let final_sim = current.sim.clone();
     let t_s: Vec<f64> = (0..n).map(|k| data.t0_s + k as f64 * ts).collect();
     let used_mask: Vec<bool> = split.class.iter().map(|&c| c != 0).collect();
-    for (i, ((kind, theta, trial), effect)) in accepted.iter().zip(&effects).enumerate() {
+    for (i, ((kind, _, trial), effect)) in accepted.iter().zip(&effects).enumerate() {
         let sim_i: &[f64] = if i + 1 == effects.len() {
             &final_sim
         } else {
@@ -1249,7 +1249,6 @@ pub(crate) fn diagnose_axis(
             bic_gain: trial.bic_gain,
             as_effect: *effect,
         });
-        let _ = theta;
         prev_stats = st_i;
         prev_sim = sim_i;
     }

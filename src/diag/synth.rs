@@ -7,6 +7,7 @@ use super::{Channel, DiagData, Recorded};
 use crate::model::{ModelError, SimOptions, VirtualPrinter};
 use crate::plan::{self, PlanError, Sample};
 use crate::profile::{Effect, Profile};
+use crate::report::sim::Noise;
 
 /// What to synthesise.
 #[derive(Debug, Clone)]
@@ -74,22 +75,6 @@ pub fn run(plant: &Profile, rate_hz: f64, cmd: &PerAxis) -> Result<(PerAxis, Per
         ]
     };
     Ok((split(&tr.position_mm), split(&tr.acceleration_mm_s2)))
-}
-
-/// Deterministic Gaussian noise (xorshift64* and Box–Muller).
-struct Noise(u64);
-
-impl Noise {
-    fn uniform(&mut self) -> f64 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        ((self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-    }
-    fn gauss(&mut self) -> f64 {
-        let (a, b) = (self.uniform(), self.uniform());
-        (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()
-    }
 }
 
 fn rms(v: &[f64]) -> f64 {

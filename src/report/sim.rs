@@ -802,16 +802,18 @@ pub struct RecordingOptions {
 }
 
 /// A small deterministic Gaussian generator (xorshift64* and Box–Muller).
-struct Noise(u64);
+pub struct Noise(pub u64);
 impl Noise {
-    fn uniform(&mut self) -> f64 {
+    /// Uniform in (0, 1).
+    pub fn uniform(&mut self) -> f64 {
         self.0 ^= self.0 >> 12;
         self.0 ^= self.0 << 25;
         self.0 ^= self.0 >> 27;
         let v = self.0.wrapping_mul(0x2545_F491_4F6C_DD1D);
         ((v >> 11) as f64 + 0.5) / (1u64 << 53) as f64
     }
-    fn gauss(&mut self) -> f64 {
+    /// Standard normal.
+    pub fn gauss(&mut self) -> f64 {
         let (u, v) = (self.uniform(), self.uniform());
         (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
     }
