@@ -20,7 +20,7 @@ use super::hybrid::{HybridFbf, Measured};
 use super::shaper::InputShaper;
 use super::track::{Controller, TrackError};
 use crate::io::recording::{Channels, RecordingError, RecordingReader, Resampler, Row};
-use crate::model::{SimOptions, VirtualPrinter};
+use crate::model::{SimOptions, VirtualAxis, VirtualPrinter};
 use crate::profile::Profile;
 
 /// What training from a recording did, per axis `[x, y]`.
@@ -37,11 +37,18 @@ pub struct PretrainSummary {
 /// Longest settling tail after a chunk (s).
 pub const MAX_TAIL_S: f64 = 0.3;
 
-/// Hybrid batches shorter than this run both axes on the calling thread: waking a second
-/// thread costs more than half of a 20-sample batch (measured: a 2-core run of the improved
-/// hybrid spent half its time in the scheduler with `rayon::join` per 20-sample batch; the
-/// paper's 100-sample batches, ≈ 100 µs each, gain from it).
-pub const PARALLEL_MIN_BATCH: usize = 50;
+/// Hybrid work shorter than this (samples) runs both axes on the calling thread: waking a
+/// second thread costs more than half of a 20-sample batch (measured: a 2-core run of the
+/// improved hybrid spent half its time in the scheduler with `rayon::join` per 20-sample
+/// batch).
+pub const PARALLEL_MIN_SAMPLES: usize = 50;
+
+/// Reference samples the hybrid stream collects before the two axes run their batches on
+/// two threads (when the printer in the loop has no x–y coupling, the axes are
+/// independent): one hand-over per second of motion at 1 kHz, against ≈ 5 ms of work per
+/// axis, so the hand-over costs well under 1 %. The command comes out this much later
+/// than the preview alone; nothing else changes (the commands are the same, bit for bit).
+pub const PARALLEL_BLOCK_SAMPLES: usize = 1000;
 
 /// Runs `a` and `b`, on two threads when `parallel`.
 fn both(parallel: bool, a: impl FnOnce() + Send, b: impl FnOnce() + Send) {
@@ -103,14 +110,119 @@ enum Kind {
         batch: usize,
     },
     Hybrid {
-        ctl: Box<[HybridFbf; 2]>,
-        /// The printer the controller learns from; `None` after training from a recording
-        /// (the model then continues on its own predictions).
-        plant: Option<Box<VirtualPrinter>>,
-        plant_started: bool,
+        axes: Box<[AxisLoop; 2]>,
+        /// The printer the controller learns from when its x and y are coupled (both axes
+        /// step together, batch by batch); independent axes carry their own.
+        coupled: Option<Box<VirtualPrinter>>,
+        coupled_started: bool,
         window: usize,
         batch: usize,
+        /// Padding a chunk's end: batches run as soon as their window is complete.
+        finishing: bool,
     },
+}
+
+/// One axis of the hybrid loop run on its own: the controller, the printer axis it learns
+/// from, and the axis' travel range. Axes whose virtual printer has no coupling between x
+/// and y are independent, so each runs a whole block of batches on its own thread.
+#[derive(Debug, Clone)]
+struct AxisLoop {
+    ctl: HybridFbf,
+    /// The printer axis in the loop; `None` when the printer is coupled (stepped by the
+    /// stream for both axes) or after training from a recording.
+    plant: Option<VirtualAxis>,
+    plant_started: bool,
+    /// The axis' travel range (mm).
+    range: (f64, f64),
+    /// Compensation given up at the range edges: samples, and the most at one sample (mm).
+    limited_samples: u64,
+    limited_max_mm: f64,
+    /// Scratch buffers of one batch.
+    cmd: Vec<f64>,
+    measured: Vec<f64>,
+}
+
+impl AxisLoop {
+    /// The commands of one batch for the window reference `window_ref`, kept inside the
+    /// travel range (the controller told what is really applied).
+    fn command(&mut self, window_ref: &[f64]) -> &[f64] {
+        self.ctl.next_batch(window_ref, &mut self.cmd);
+        if limit_axis_to_range(
+            self.range,
+            &mut self.cmd,
+            window_ref,
+            &mut self.limited_samples,
+            &mut self.limited_max_mm,
+        ) {
+            self.ctl.override_batch(&self.cmd);
+        }
+        &self.cmd
+    }
+
+    /// One whole batch on this axis' own printer (or the model's own predictions).
+    fn batch(&mut self, window_ref: &[f64], out: &mut Vec<f64>) {
+        self.command(window_ref);
+        self.measured.clear();
+        match &mut self.plant {
+            Some(plant) => {
+                let mut rest = &self.cmd[..];
+                if !self.plant_started {
+                    self.plant_started = true;
+                    // CONTRACTS §1: the axis starts at rest in equilibrium.
+                    let u0 = rest[0];
+                    self.measured.push(plant.start(u0).unwrap_or(u0));
+                    rest = &rest[1..];
+                }
+                plant.run_batch_into(rest, &mut self.measured);
+            }
+            None => self.measured = self.ctl.predict_pending(),
+        }
+        self.ctl.observe(&self.measured);
+        self.ctl.take_stats();
+        out.extend_from_slice(&self.cmd);
+    }
+
+    /// `batches` batches over `refs` (this axis' pending reference): batch i shapes the
+    /// window starting at sample i·N_p.
+    fn run(
+        &mut self,
+        refs: &[f64],
+        batches: usize,
+        window: usize,
+        batch: usize,
+        out: &mut Vec<f64>,
+    ) {
+        for i in 0..batches {
+            self.batch(&refs[i * batch..i * batch + window], out);
+        }
+    }
+}
+
+/// Keeps one axis' batch of commands inside its travel range `(lo, hi)`: where a command
+/// would leave it, the compensation (command − reference) is cut back to what the range
+/// leaves room for. The reference is inside the range (the interpreter refuses moves
+/// outside it). Counts what was given up; returns whether anything changed.
+fn limit_axis_to_range(
+    (lo, hi): (f64, f64),
+    cmd: &mut [f64],
+    refs: &[f64],
+    samples: &mut u64,
+    max_mm: &mut f64,
+) -> bool {
+    if !(lo.is_finite() || hi.is_finite()) {
+        return false;
+    }
+    let mut changed = false;
+    for (u, &r) in cmd.iter_mut().zip(refs) {
+        let v = u.clamp(lo.min(r), hi.max(r));
+        if v != *u {
+            *samples += 1;
+            *max_mm = max_mm.max((v - *u).abs());
+            *u = v;
+            changed = true;
+        }
+    }
+    changed
 }
 
 impl StreamShaper {
@@ -124,6 +236,20 @@ impl StreamShaper {
         plant: &Profile,
         sim: SimOptions,
         settle_mm: f64,
+    ) -> Result<StreamShaper, TrackError> {
+        Self::build(controller, model, plant, sim, settle_mm, true)
+    }
+
+    /// [`StreamShaper::new`]; with `split_axes = false` the hybrid loop steps an
+    /// uncoupled printer batch by batch for both axes too (the reference the parallel
+    /// blocks are tested against).
+    fn build(
+        controller: Controller,
+        model: &Profile,
+        plant: &Profile,
+        sim: SimOptions,
+        settle_mm: f64,
+        split_axes: bool,
     ) -> Result<StreamShaper, TrackError> {
         let ts_s = model.sample_time_s;
         let axes = [&model.axes.x.model, &model.axes.y.model];
@@ -176,15 +302,34 @@ impl StreamShaper {
                 window: cfg.window,
                 batch: cfg.batch,
             },
-            Controller::Hybrid(cfg, hcfg) => Kind::Hybrid {
-                ctl: Box::new(std::array::from_fn(|a| {
-                    HybridFbf::new(Arc::new(FbfBasis::new(axes[a], ts_s, cfg)), hcfg)
-                })),
-                plant: Some(Box::new(VirtualPrinter::from_profile(plant, sim)?)),
-                plant_started: false,
-                window: cfg.window,
-                batch: cfg.batch,
-            },
+            Controller::Hybrid(cfg, hcfg) => {
+                let lim = [&model.axes.x.limits, &model.axes.y.limits];
+                let printer = VirtualPrinter::from_profile(plant, sim)?;
+                let (coupled, plants) = if printer.is_coupled() || !split_axes {
+                    (Some(Box::new(printer)), [None, None])
+                } else {
+                    let [px, py] = printer.into_axes().expect("independent axes");
+                    (None, [Some(px), Some(py)])
+                };
+                let mut plants = plants.into_iter();
+                Kind::Hybrid {
+                    axes: Box::new(std::array::from_fn(|a| AxisLoop {
+                        ctl: HybridFbf::new(Arc::new(FbfBasis::new(axes[a], ts_s, cfg)), hcfg),
+                        plant: plants.next().flatten(),
+                        plant_started: false,
+                        range: (lim[a].position_min_mm, lim[a].position_max_mm),
+                        limited_samples: 0,
+                        limited_max_mm: 0.0,
+                        cmd: Vec::with_capacity(cfg.batch),
+                        measured: Vec::with_capacity(cfg.batch),
+                    })),
+                    coupled,
+                    coupled_started: false,
+                    window: cfg.window,
+                    batch: cfg.batch,
+                    finishing: false,
+                }
+            }
         };
         let lim = [&model.axes.x.limits, &model.axes.y.limits];
         Ok(StreamShaper {
@@ -219,7 +364,10 @@ impl StreamShaper {
         mut next: impl FnMut() -> Result<Option<Row>, RecordingError>,
     ) -> Result<PretrainSummary, RecordingError> {
         let Kind::Hybrid {
-            ctl, plant, batch, ..
+            axes,
+            coupled,
+            batch,
+            ..
         } = &mut self.kind
         else {
             return Ok(PretrainSummary::default());
@@ -237,8 +385,8 @@ impl StreamShaper {
         let mut rs = Resampler::new(self.ts_s);
         let mut grid = Vec::new();
         let mut buf: Vec<Row> = Vec::with_capacity(*batch);
-        let train = |rows: &[Row], ctl: &mut [HybridFbf; 2], summary: &mut PretrainSummary| {
-            for (a, c) in ctl.iter_mut().enumerate() {
+        let train = |rows: &[Row], axes: &mut [AxisLoop; 2], summary: &mut PretrainSummary| {
+            for (a, c) in axes.iter_mut().map(|l| &mut l.ctl).enumerate() {
                 let Some(channel) = summary.channel[a] else {
                     continue;
                 };
@@ -263,19 +411,20 @@ impl StreamShaper {
             for r in grid.drain(..) {
                 buf.push(r);
                 if buf.len() == *batch {
-                    train(&buf, ctl, &mut summary);
+                    train(&buf, axes, &mut summary);
                     buf.clear();
                 }
             }
         }
         if !buf.is_empty() {
-            train(&buf, ctl, &mut summary);
+            train(&buf, axes, &mut summary);
         }
-        for (a, c) in ctl.iter_mut().enumerate() {
-            summary.trusted[a] = c.trusted();
-            c.freeze();
+        for (a, l) in axes.iter_mut().enumerate() {
+            summary.trusted[a] = l.ctl.trusted();
+            l.ctl.freeze();
+            l.plant = None;
         }
-        *plant = None;
+        *coupled = None;
         Ok(summary)
     }
 
@@ -283,39 +432,37 @@ impl StreamShaper {
     /// the standard one (both axes).
     pub fn hybrid_fallbacks(&self) -> u64 {
         match &self.kind {
-            Kind::Hybrid { ctl, .. } => ctl.iter().map(HybridFbf::fallbacks).sum(),
+            Kind::Hybrid { axes, .. } => axes.iter().map(|l| l.ctl.fallbacks()).sum(),
             _ => 0,
         }
     }
 
     /// The compensation the travel range made the controllers give up so far.
     pub fn range_limits(&self) -> RangeLimits {
-        self.range_limits
+        let mut r = self.range_limits;
+        if let Kind::Hybrid { axes, .. } = &self.kind {
+            for (a, l) in axes.iter().enumerate() {
+                r.samples[a] += l.limited_samples;
+                r.max_mm[a] = r.max_mm[a].max(l.limited_max_mm);
+            }
+        }
+        r
     }
 
-    /// Keeps a batch of commands inside the travel range: where a command would leave it,
-    /// the compensation (command − reference) is cut back to what the range leaves room
-    /// for — before the command is applied, so the controller's model and the printer in
-    /// the loop run what is emitted and the next windows correct for it. The reference is
-    /// inside the range (the interpreter refuses moves outside it). Returns whether
-    /// anything changed.
+    /// Keeps a batch of commands of both axes inside the travel range (see
+    /// [`limit_axis_to_range`]) before they are applied, so the controllers' models and the
+    /// printer in the loop run what is emitted and the next windows correct for it.
+    /// Returns whether anything changed.
     fn limit_to_range(&mut self, cmd: &mut [Vec<f64>; 2], refs: &[Vec<f64>; 2]) -> bool {
         let mut changed = false;
         for a in 0..2 {
-            let (lo, hi) = self.range[a];
-            if !(lo.is_finite() || hi.is_finite()) {
-                continue;
-            }
-            for (u, &r) in cmd[a].iter_mut().zip(&refs[a]) {
-                let v = u.clamp(lo.min(r), hi.max(r));
-                if v != *u {
-                    let given_up = (v - *u).abs();
-                    self.range_limits.samples[a] += 1;
-                    self.range_limits.max_mm[a] = self.range_limits.max_mm[a].max(given_up);
-                    *u = v;
-                    changed = true;
-                }
-            }
+            changed |= limit_axis_to_range(
+                self.range[a],
+                &mut cmd[a],
+                &refs[a],
+                &mut self.range_limits.samples[a],
+                &mut self.range_limits.max_mm[a],
+            );
         }
         changed
     }
@@ -340,8 +487,14 @@ impl StreamShaper {
         if self.chunk_samples == 0 && self.last_cmd.is_some_and(|u| u != r) {
             // The machine was moved between chunks (homing): the virtual printer starts
             // again at rest there.
-            if let Kind::Hybrid { plant_started, .. } = &mut self.kind {
-                *plant_started = false;
+            if let Kind::Hybrid {
+                axes,
+                coupled_started,
+                ..
+            } = &mut self.kind
+            {
+                *coupled_started = false;
+                axes.iter_mut().for_each(|l| l.plant_started = false);
             }
         }
         self.chunk_samples += 1;
@@ -360,14 +513,65 @@ impl StreamShaper {
                 self.shaper_push(r);
                 self.shaper_drain(out);
             }
-            Kind::Fbs { window, .. } | Kind::Hybrid { window, .. } => {
+            Kind::Fbs { window, .. } => {
                 let window = *window;
                 self.pending.push_back(r);
                 while self.pending.len() >= window {
                     self.batch(out);
                 }
             }
+            Kind::Hybrid { .. } => {
+                self.pending.push_back(r);
+                self.hybrid_blocks(out);
+            }
         }
+    }
+
+    /// Runs the hybrid batches whose windows are complete: a coupled printer batch by
+    /// batch for both axes together; independent axes once [`PARALLEL_BLOCK_SAMPLES`] are
+    /// waiting (or at once while a chunk's end is padded), each axis over the whole block
+    /// on its own thread.
+    fn hybrid_blocks(&mut self, out: &mut Vec<[f64; 2]>) {
+        let Kind::Hybrid {
+            axes,
+            coupled,
+            window,
+            batch,
+            finishing,
+            ..
+        } = &mut self.kind
+        else {
+            unreachable!("only the hybrid controller runs in blocks")
+        };
+        let (window, batch) = (*window, *batch);
+        if coupled.is_some() {
+            while self.pending.len() >= window {
+                self.batch(out);
+            }
+            return;
+        }
+        let n = self.pending.len();
+        if n < window {
+            return;
+        }
+        let available = (n - window) / batch + 1;
+        let block = PARALLEL_BLOCK_SAMPLES.div_ceil(batch).max(1);
+        if available < block && !*finishing {
+            return;
+        }
+        let len = (available - 1) * batch + window;
+        let refs: [Vec<f64>; 2] =
+            std::array::from_fn(|a| self.pending.iter().take(len).map(|r| r[a]).collect());
+        let mut cmd: [Vec<f64>; 2] = std::array::from_fn(|_| Vec::with_capacity(available * batch));
+        let [lx, ly] = &mut **axes;
+        let [cx, cy] = &mut cmd;
+        both(
+            available * batch >= PARALLEL_MIN_SAMPLES,
+            || lx.run(&refs[0], available, window, batch, cx),
+            || ly.run(&refs[1], available, window, batch, cy),
+        );
+        out.extend(cmd[0].iter().zip(&cmd[1]).map(|(&x, &y)| [x, y]));
+        self.pending.drain(..available * batch);
     }
 
     /// Ends the chunk at rest at its last reference sample: appends the commands of every
@@ -398,6 +602,7 @@ impl StreamShaper {
         let mut extra: Vec<[f64; 2]> = Vec::new();
         let mut settled_run = 0usize;
         let mut got = Vec::new();
+        self.set_finishing(true);
         // Pad until every pushed sample has its command, then until the command settles.
         while owed > 0 || (settled_run < need_run && extra.len() < max_tail) {
             // One rest sample beyond the chunk's end (not counted in the chunk).
@@ -425,6 +630,7 @@ impl StreamShaper {
                 }
             }
         }
+        self.set_finishing(false);
         // Drop the settled end of the tail, keep the part that still moves, and end
         // exactly at the reference's rest (the sync point's position).
         let keep = extra.len() - (settled_run + 1).min(extra.len());
@@ -435,16 +641,34 @@ impl StreamShaper {
             // rest position too (a hybrid command may have held an offset against static
             // forces until here).
             if let Kind::Hybrid {
-                plant: Some(plant),
-                plant_started: true,
+                axes,
+                coupled,
+                coupled_started,
                 ..
             } = &mut self.kind
             {
-                plant.step(last);
+                match coupled {
+                    Some(plant) if *coupled_started => {
+                        plant.step(last);
+                    }
+                    _ => {
+                        for (l, &u) in axes.iter_mut().zip(&last) {
+                            if let (Some(plant), true) = (&mut l.plant, l.plant_started) {
+                                plant.step(u);
+                            }
+                        }
+                    }
+                }
             }
         }
         self.last_cmd = Some(last);
         self.restart();
+    }
+
+    fn set_finishing(&mut self, on: bool) {
+        if let Kind::Hybrid { finishing, .. } = &mut self.kind {
+            *finishing = on;
+        }
     }
 
     /// Reference samples pushed in this chunk whose command is still owed.
@@ -472,11 +696,12 @@ impl StreamShaper {
                 *base = 0;
             }
             Kind::Fbs { ctl, .. } => ctl.iter_mut().for_each(StandardFbf::restart),
-            Kind::Hybrid { ctl, .. } => ctl.iter_mut().for_each(HybridFbf::restart),
+            Kind::Hybrid { axes, .. } => axes.iter_mut().for_each(|l| l.ctl.restart()),
         }
     }
 
-    /// One receding-horizon batch of both axes from the first N_w pending samples.
+    /// One receding-horizon batch of both axes from the first N_w pending samples: standard
+    /// FBF, or the hybrid controller learning from a printer whose x and y are coupled.
     fn batch(&mut self, out: &mut Vec<[f64; 2]>) {
         let (window, batch) = match &self.kind {
             Kind::Fbs { window, batch, .. } | Kind::Hybrid { window, batch, .. } => {
@@ -487,81 +712,48 @@ impl StreamShaper {
         let refs: [Vec<f64>; 2] =
             std::array::from_fn(|a| self.pending.iter().take(window).map(|r| r[a]).collect());
         let mut cmd: [Vec<f64>; 2] = [Vec::with_capacity(batch), Vec::with_capacity(batch)];
-        // The commands of the batch.
-        match &mut self.kind {
-            Kind::Fbs { ctl, .. } => {
-                let [cx, cy] = &mut cmd;
-                let [fx, fy] = ctl;
-                // A standard-FBF batch is a few microseconds: never worth a second thread.
-                both(
-                    false,
-                    || fx.next_batch(&refs[0], cx),
-                    || fy.next_batch(&refs[1], cy),
-                );
-            }
-            Kind::Hybrid { ctl, .. } => {
-                let [cx, cy] = &mut cmd;
-                let [hx, hy] = &mut **ctl;
-                both(
-                    batch >= PARALLEL_MIN_BATCH,
-                    || hx.next_batch(&refs[0], cx),
-                    || hy.next_batch(&refs[1], cy),
-                );
-            }
-            _ => unreachable!(),
-        }
-        // Inside the travel range, and the controllers told what is really applied.
-        if self.limit_to_range(&mut cmd, &refs) {
-            match &mut self.kind {
-                Kind::Fbs { ctl, .. } => {
-                    ctl[0].override_batch(&cmd[0]);
-                    ctl[1].override_batch(&cmd[1]);
-                }
-                Kind::Hybrid { ctl, .. } => {
-                    ctl[0].override_batch(&cmd[0]);
-                    ctl[1].override_batch(&cmd[1]);
-                }
-                _ => unreachable!(),
+        if let Kind::Fbs { ctl, .. } = &mut self.kind {
+            // A standard-FBF batch is a few microseconds: never worth a second thread.
+            ctl[0].next_batch(&refs[0], &mut cmd[0]);
+            ctl[1].next_batch(&refs[1], &mut cmd[1]);
+            // Inside the travel range, and the controllers told what is really applied.
+            if self.limit_to_range(&mut cmd, &refs) {
+                let Kind::Fbs { ctl, .. } = &mut self.kind else {
+                    unreachable!()
+                };
+                ctl[0].override_batch(&cmd[0]);
+                ctl[1].override_batch(&cmd[1]);
             }
         }
-        // The hybrid controller learns from the printer running what is applied.
+        // The hybrid controller learns from the coupled printer running what is applied.
         if let Kind::Hybrid {
-            ctl,
-            plant,
-            plant_started,
+            axes,
+            coupled: Some(plant),
+            coupled_started,
             ..
         } = &mut self.kind
         {
-            let [hx, hy] = &mut **ctl;
+            for (a, l) in axes.iter_mut().enumerate() {
+                cmd[a].extend_from_slice(l.command(&refs[a]));
+            }
             let mut measured: [Vec<f64>; 2] =
                 [Vec::with_capacity(batch), Vec::with_capacity(batch)];
-            match plant {
-                Some(plant) => {
-                    for (&ux, &uy) in cmd[0].iter().zip(&cmd[1]) {
-                        let u = [ux, uy];
-                        let y = if *plant_started {
-                            plant.step(u)
-                        } else {
-                            *plant_started = true;
-                            // CONTRACTS §1: the axis starts at rest in equilibrium.
-                            plant.start(u).unwrap_or(u)
-                        };
-                        measured[0].push(y[0]);
-                        measured[1].push(y[1]);
-                    }
-                }
-                None => {
-                    measured = [hx.predict_pending(), hy.predict_pending()];
-                }
+            for (&ux, &uy) in cmd[0].iter().zip(&cmd[1]) {
+                let u = [ux, uy];
+                let y = if *coupled_started {
+                    plant.step(u)
+                } else {
+                    *coupled_started = true;
+                    // CONTRACTS §1: the axis starts at rest in equilibrium.
+                    plant.start(u).unwrap_or(u)
+                };
+                measured[0].push(y[0]);
+                measured[1].push(y[1]);
             }
-            let [mx, my] = &measured;
-            both(
-                batch >= PARALLEL_MIN_BATCH,
-                || hx.observe(mx),
-                || hy.observe(my),
-            );
-            hx.take_stats();
-            hy.take_stats();
+            for (l, m) in axes.iter_mut().zip(&measured) {
+                l.ctl.observe(m);
+                l.ctl.take_stats();
+            }
         }
         out.extend(cmd[0].iter().zip(&cmd[1]).map(|(&x, &y)| [x, y]));
         self.pending.drain(..batch);
@@ -672,6 +864,58 @@ mod tests {
                 assert_eq!(*t, [0.0, 0.0], "{name}");
             }
         }
+    }
+
+    /// The first `seconds` of a bundled print's planned x/y motion (paper printer).
+    fn print_path(file: &str, seconds: f64) -> Vec<[f64; 2]> {
+        let p = Profile::default_profile();
+        let path = format!("{}/gcode-samples/{file}", env!("CARGO_MANIFEST_DIR"));
+        let gcode = std::fs::read(path).unwrap();
+        let mut r = Vec::new();
+        let _ = crate::plan::plan_reader(&gcode[..], &p, |s: &crate::plan::Sample| {
+            if s.t_s < seconds {
+                r.push([s.pos[0], s.pos[1]]);
+            }
+            Ok(())
+        });
+        r
+    }
+
+    #[test]
+    fn parallel_axis_blocks_equal_the_lockstep_loop_bit_for_bit() {
+        // Independent axes run whole blocks of batches on two threads; the lockstep loop
+        // steps one two-axis printer batch by batch. Same commands, same learning, same
+        // tails, including chunks that end inside a block and travel-range cuts.
+        let r = print_path("benchy-layers.gcode", 12.0);
+        assert!(r.len() > 10_000);
+        let mut p = Profile::default_profile();
+        let (lo, hi) = r.iter().fold((f64::MAX, f64::MIN), |(lo, hi), v| {
+            (lo.min(v[0]), hi.max(v[0]))
+        });
+        // The reference touches both ends of x: the compensation is cut there.
+        p.axes.x.limits.position_min_mm = lo;
+        p.axes.x.limits.position_max_mm = hi;
+        let c = Controller::from_name("hybrid").unwrap();
+        let run = |split: bool| {
+            let mut s = StreamShaper::build(c, &p, &p, SimOptions::default(), 1e-5, split).unwrap();
+            let (mut out, mut tail) = (Vec::new(), Vec::new());
+            for (k, &v) in r.iter().enumerate() {
+                s.push(v, &mut out);
+                // Chunk ends at 3.4 s and 7.77 s (inside a block, not on a batch edge).
+                if k == 3400 || k == 7770 {
+                    s.finish_chunk(&mut out, &mut tail);
+                }
+            }
+            s.finish_chunk(&mut out, &mut tail);
+            (out, tail, s.range_limits(), s.hybrid_fallbacks())
+        };
+        let (split, lockstep) = (run(true), run(false));
+        assert!(split.2.samples[0] > 0, "the range cut some compensation");
+        assert_eq!(split.0.len(), r.len());
+        assert_eq!(split.0, lockstep.0, "commands");
+        assert_eq!(split.1, lockstep.1, "tails");
+        assert_eq!(split.2, lockstep.2, "range limits");
+        assert_eq!(split.3, lockstep.3, "fallbacks");
     }
 
     #[test]
