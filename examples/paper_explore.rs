@@ -67,6 +67,7 @@ fn main() {
                 _ => base.features,
             },
             guarded: env("GUARDED", if base.guarded { 1.0 } else { 0.0 }) > 0.0,
+            memory_s: env("MEMORY_S", base.memory_s),
         };
         let std_run = run_axis(
             &r,

@@ -89,7 +89,22 @@ pub struct HybridConfig {
     /// ([`GAIN_TOLERANCE`]) and the departure bound ([`SANITY_FACTOR`]). A batch that fails
     /// them is standard FBF and the trust gate must re-earn trust.
     pub guarded: bool,
+    /// Memory of the data-driven model (s): past data are down-weighted by e^(−age/memory)
+    /// (exponential forgetting of the ridge's normal equations). `f64::INFINITY` keeps
+    /// everything, as the paper's estimator (Eq. 27) does. See [`IMPROVED_MEMORY_S`].
+    pub memory_s: f64,
 }
+
+/// The improved controller's memory (s). With the paper's infinite memory the estimate
+/// kept moving for the whole of an 11-hour print: the ridge's largest eigenvalue grew in
+/// proportion to the samples (λ ever smaller beside it), the weight the model put on its
+/// own past errors (Σ ŵ_epb) rose from 0.23 after 3 minutes to 0.60 after 7.4 hours while
+/// the physics-informed features lost weight, so the window recursion on predicted errors
+/// (gain 1/(1 − Σ ŵ_epb)) amplified more and more, until the command went 9.8 mm off the
+/// path 7 hours in (docs/CONTROL.md, "Any print length"). Ten minutes of data is
+/// 30 000 batches: plenty for 17 weights, and the estimate is a function of the last
+/// minutes of the print only, the same after 10 minutes as after 10 hours.
+pub const IMPROVED_MEMORY_S: f64 = 600.0;
 
 impl HybridConfig {
     /// The paper's controller (Section IV): q = 4, p = 50, 5 warm-up batches; λ (not given
@@ -103,6 +118,7 @@ impl HybridConfig {
             features: Features::Paper,
             gate: Gate::Warmup(5),
             guarded: false,
+            memory_s: f64::INFINITY,
         }
     }
 
@@ -119,6 +135,7 @@ impl HybridConfig {
                 samples: 100,
             },
             guarded: true,
+            memory_s: IMPROVED_MEMORY_S,
         }
     }
 
@@ -201,6 +218,12 @@ impl Weights {
                 .copied()
                 .collect(),
         }
+    }
+
+    /// Whether the recursion on predicted errors is a clear contraction:
+    /// Σ|ŵ_epb| < [`ERROR_RECURSION_L1_LIMIT`] (false for NaN weights).
+    pub fn error_recursion_contracts(&self) -> bool {
+        self.epb.iter().map(|x| x.abs()).sum::<f64>() < ERROR_RECURSION_L1_LIMIT
     }
 
     /// ŷ_h over a window (Eq. 3 applied recursively, the map of Eq. 17): `v` is ŷ_pb on the
@@ -349,6 +372,11 @@ pub const SANITY_MARGIN_MM: f64 = 0.05;
 /// Largest relative difference between the learnt model's and the physics model's response
 /// to a basis function that the hybrid solve accepts.
 pub const GAIN_TOLERANCE: f64 = 0.3;
+/// Largest Σ|ŵ_epb| the hybrid solve accepts: below 1 the recursion on predicted errors
+/// is a contraction, so over a window it amplifies the bias and the error history by at
+/// most 1/(1 − Σ|ŵ_epb|) = 5×. With a finite memory the improved model stayed at 0.25–0.49
+/// for a whole 11-hour print; with the paper's infinite memory Σ ŵ_epb crept to 0.99.
+pub const ERROR_RECURSION_L1_LIMIT: f64 = 0.8;
 
 /// A measured batch of a recording.
 #[derive(Debug, Clone, Copy)]
@@ -548,6 +576,11 @@ impl HybridFbf {
         let mut elag = std::mem::take(e_tail);
         elag.extend_from_slice(e);
         if learn {
+            if self.cfg.memory_s.is_finite() {
+                // Exponential forgetting: the data so far lose e^(−n Ts / memory).
+                let age_s = e.len() as f64 * self.h.basis.axis().ts_s();
+                self.ridge.forget((-age_s / self.cfg.memory_s).exp());
+            }
             let (g, b) = batch_sums(&ylag, &elag, rf, q, p, self.cfg.n_reference(), e.len());
             self.ridge.add_sums(&g, &b, e.len() as u64);
             if let Some(w) = self.ridge.solve() {
@@ -810,9 +843,10 @@ impl HybridFbf {
     /// Eq. 26: the current coefficients minimising ‖y_d − ŷ_h‖ over the window.
     ///
     /// `None` when the learnt model's response to the command differs from the physics
-    /// model's by more than [`GAIN_TOLERANCE`] (relative, over the window): a data-driven
+    /// model's by more than [`GAIN_TOLERANCE`] (relative, over the window), or its error
+    /// recursion is not a clear contraction ([`ERROR_RECURSION_L1_LIMIT`]): a data-driven
     /// model that claims the command has lost (or multiplied) its effect — or whose error
-    /// recursion has become unstable — would turn the solve into an explosion. The caller
+    /// recursion is near instability — would turn the solve into an explosion. The caller
     /// then uses standard FBF for the batch.
     fn solve_hybrid(&self, window_ref: &[f64], rf: &[f64], guarded: bool) -> Option<DVector<f64>> {
         let w = self.weights.as_ref().expect("trained");
@@ -841,7 +875,8 @@ impl HybridFbf {
             diff += (a - b) * (a - b);
             norm += b * b;
         }
-        let within = diff <= GAIN_TOLERANCE * GAIN_TOLERANCE * norm; // false for NaN too
+        let within = diff <= GAIN_TOLERANCE * GAIN_TOLERANCE * norm // false for NaN too
+            && w.error_recursion_contracts();
         if guarded && !within {
             return None;
         }
@@ -1000,6 +1035,7 @@ pub fn solve_shifted(h: &[f64], kappa: usize, m: usize, r: &[f64]) -> DVector<f6
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::f64::consts::PI;
 
     fn weights(q: usize, p: usize) -> Weights {
         Weights {
@@ -1080,6 +1116,101 @@ mod tests {
             (&g - &gd).norm()
         );
         assert!((&b - &bd).norm() < 1e-12 * (1.0 + bd.norm()));
+    }
+
+    /// RMS prediction error (mm) of the improved controller (memory `memory_s`) over the
+    /// last 5 s of shaping 80 s of a periodic reference on the paper's x axis, whose cable
+    /// stiffness is `early_cable` for the first 40 s and the paper's 1.0 after.
+    fn weights_after_a_change(memory_s: f64, early_cable: f64) -> f64 {
+        use crate::model::{SimOptions, VirtualAxis};
+        use crate::profile::{Effect, Profile};
+        let p = Profile::default_profile();
+        let ts = p.sample_time_s;
+        let mut early = p.axes.x.clone();
+        for e in &mut early.effects {
+            if let Effect::CableStiffness { coefficient } = e {
+                *coefficient = early_cable;
+            }
+        }
+        let n = 80_000;
+        let r: Vec<f64> = (0..n)
+            .map(|k| {
+                let t = k as f64 * ts;
+                let ramp = (t / 0.5).min(1.0);
+                30.0 + ramp * 10.0 * ((2.0 * PI * 0.7 * t).sin() + 0.5 * (2.0 * PI * 1.9 * t).sin())
+            })
+            .collect();
+        let basis = Arc::new(FbfBasis::new(
+            &p.axes.x.model,
+            ts,
+            HybridConfig::improved_fbf(),
+        ));
+        let mut c = HybridFbf::new(
+            basis,
+            HybridConfig {
+                memory_s,
+                ..HybridConfig::improved()
+            },
+        );
+        let mut plants = [
+            VirtualAxis::new(&early, ts, SimOptions::default()).unwrap(),
+            VirtualAxis::new(&p.axes.x, ts, SimOptions::default()).unwrap(),
+        ];
+        let (mut k, mut started) = (0usize, [false; 2]);
+        c.run(&r, |u| {
+            u.iter()
+                .map(|&u| {
+                    let i = usize::from(k >= n / 2);
+                    k += 1;
+                    if started[i] {
+                        plants[i].step(u)
+                    } else {
+                        started[i] = true;
+                        plants[i].start(u).unwrap()
+                    }
+                })
+                .collect()
+        });
+        // RMS of the hybrid model's prediction error over the last 5 s.
+        let last: Vec<f64> = c
+            .stats()
+            .iter()
+            .rev()
+            .take(250)
+            .map(|s| s.hybrid_error_rms_mm)
+            .collect();
+        (last.iter().map(|x| x * x).sum::<f64>() / last.len() as f64).sqrt()
+    }
+
+    #[test]
+    fn a_finite_memory_forgets_what_the_print_did_long_ago() {
+        // Two runs that differ only in their first 40 s (the cable three times as stiff):
+        // with a 2 s memory, 40 s later they predict the printer equally well; with the
+        // paper's infinite memory the first 40 s still weigh as much as the last.
+        let same = weights_after_a_change(2.0, 1.0);
+        let other = weights_after_a_change(2.0, 3.0);
+        let same_inf = weights_after_a_change(f64::INFINITY, 1.0);
+        let other_inf = weights_after_a_change(f64::INFINITY, 3.0);
+        assert!(
+            (other - same).abs() < 0.01 * same,
+            "finite memory: {other} mm vs {same} mm"
+        );
+        assert!(
+            other_inf > 3.0 * same_inf,
+            "infinite memory: {other_inf} vs {same_inf}"
+        );
+        assert!(same < same_inf, "{same} vs {same_inf}");
+    }
+
+    #[test]
+    fn a_near_integrating_error_recursion_is_not_used() {
+        let mut w = weights(4, 10);
+        assert!(w.error_recursion_contracts(), "{:?}", w.epb);
+        let l1: f64 = w.epb.iter().map(|x| x.abs()).sum();
+        w.epb[0] += ERROR_RECURSION_L1_LIMIT - l1;
+        assert!(!w.error_recursion_contracts());
+        w.epb[0] = f64::NAN;
+        assert!(!w.error_recursion_contracts());
     }
 
     #[test]
