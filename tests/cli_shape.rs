@@ -363,3 +363,78 @@ fn a_command_that_leaves_the_path_is_never_written() {
         .code(1)
         .stderr(predicate::str::contains("off the path"));
 }
+
+#[test]
+fn the_report_gives_the_static_offset_compensated_apart_from_the_vibration() {
+    // The paper's plant: cable stiffness F = 1.0·y|y| (mN, y in mm) against k = 24674
+    // kg/s², so holding the head at y takes a static offset of y²/24674 mm. The report's
+    // static offset compensated is that figure at the part's far corner, the unshaped
+    // error's static part is the same size, and vibration is reported apart from it.
+    let dir = tempfile::tempdir().unwrap();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let report = dir.path().join("r.json");
+    bin()
+        .arg(cube())
+        .arg("-o")
+        .arg(dir.path().join("s.gcode"))
+        .arg("--profile")
+        .arg(root.join("machine-profiles/paper-3d-printer.json"))
+        .arg("--report")
+        .arg(&report)
+        .assert()
+        .success()
+        .stderr(predicate::str::contains("static offset compensated x ≤"));
+    // The farthest the path goes on each axis, from the planner.
+    let profile = hfbf_gcode::profile::Profile::from_file(
+        &root.join("machine-profiles/paper-3d-printer.json"),
+    )
+    .unwrap();
+    let gcode = std::fs::read(cube()).unwrap();
+    let mut far = [0.0f64; 2];
+    hfbf_gcode::plan::plan_reader(&gcode[..], &profile, |s: &hfbf_gcode::plan::Sample| {
+        far[0] = far[0].max(s.pos[0].abs());
+        far[1] = far[1].max(s.pos[1].abs());
+        Ok(())
+    })
+    .unwrap();
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    for (a, name) in ["x", "y"].iter().enumerate() {
+        let expected_um = 1e3 * far[a] * far[a] / 24674.0;
+        let shaped = &r["shaped"]["axes"][name];
+        let original = &r["original"]["axes"][name];
+        let offset = shaped["static_offset"]["max_um"].as_f64().unwrap();
+        assert!(
+            (offset - expected_um).abs() < 0.05 * expected_um,
+            "{name}: static offset {offset:.1} µm, the cable needs {expected_um:.1} µm"
+        );
+        let rms = shaped["static_offset"]["rms_um"].as_f64().unwrap();
+        assert!(rms > 0.3 * offset && rms <= offset, "{name}: RMS {rms}");
+        // Unshaped, the error is mostly that offset; shaped, the static part is gone and
+        // what is left is reported apart from the vibration.
+        let o_static = original["static_error"]["rms_error_um"].as_f64().unwrap();
+        let o_vib = original["vibration_error"]["rms_error_um"]
+            .as_f64()
+            .unwrap();
+        let s_static = shaped["static_error"]["rms_error_um"].as_f64().unwrap();
+        let s_vib = shaped["vibration_error"]["rms_error_um"].as_f64().unwrap();
+        assert!(
+            (o_static - rms).abs() < 0.1 * rms,
+            "{name}: {o_static} vs {rms}"
+        );
+        assert!(
+            s_static < 0.1 * o_static,
+            "{name}: static {o_static} → {s_static}"
+        );
+        assert!(
+            o_vib > 0.0 && s_vib < 0.5 * o_vib,
+            "{name}: vibration {o_vib} → {s_vib}"
+        );
+        // The split covers the whole error.
+        let total = shaped["rms_error_um"].as_f64().unwrap();
+        assert!(total <= s_static + s_vib + 1e-9 && total >= s_static.max(s_vib));
+        assert!(
+            original["static_offset"].is_null(),
+            "the original holds no offset"
+        );
+    }
+}

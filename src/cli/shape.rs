@@ -672,8 +672,8 @@ pub fn html_page(file: &str, r: &ShapeReport) -> anyhow::Result<String> {
             (
                 c.controller.clone(),
                 c.duration_s,
-                c.axes.x,
-                c.axes.y,
+                c.axes.x.total(),
+                c.axes.y.total(),
                 c.plane,
             )
         })
@@ -710,6 +710,13 @@ fn summary_line(path: &Path, s: &ShapeStats, r: Option<&ShapeReport>) -> String 
             r.shaped.axes.y.rms_error_um,
             r.print_time_change_pct
         ));
+        if let (Some(ox), Some(oy)) = (r.shaped.axes.x.static_offset, r.shaped.axes.y.static_offset)
+        {
+            t.push_str(&format!(
+                "; static offset compensated x ≤ {:.1} µm (RMS {:.1}), y ≤ {:.1} µm (RMS {:.1})",
+                ox.max_um, ox.rms_um, oy.max_um, oy.rms_um
+            ));
+        }
     }
     t
 }

@@ -101,12 +101,27 @@ pub fn report_html(inp: &HtmlInput) -> Result<String, String> {
     h.push_str(&spectrum_svg(o, s, inp.ts_s)?);
     h.push_str("<h2>Errors</h2>\n<table><tr><th></th><th>original RMS</th><th>original max</th><th>shaped RMS</th><th>shaped max</th></tr>\n");
     for (name, a, b) in [
-        ("x", o.axes.x, s.axes.x),
-        ("y", o.axes.y, s.axes.y),
+        ("x", o.axes.x.total(), s.axes.x.total()),
+        ("y", o.axes.y.total(), s.axes.y.total()),
         ("plane", o.plane, s.plane),
         ("while printing", o.printing, s.printing),
     ] {
         row(&mut h, name, a, b);
+    }
+    h.push_str("</table>\n<h2>Static offset and vibration, per axis</h2>\n<p>Each error split by two moving averages of two periods of the slowest mode: the static part (offsets against cable, friction and drag forces, slow lag) and the vibration part (the rest). The static offset compensated is the shaped command's departure from the path, filtered the same way.</p>\n<table><tr><th></th><th>original static RMS / max</th><th>original vibration RMS / max</th><th>shaped static RMS / max</th><th>shaped vibration RMS / max</th><th>static offset compensated RMS / max</th></tr>\n");
+    for (name, a, b) in [("x", &o.axes.x, &s.axes.x), ("y", &o.axes.y, &s.axes.y)] {
+        let pair = |e: ErrorStats| format!("{:.2} / {:.1}", e.rms_error_um, e.max_error_um);
+        let offset = b.static_offset.map_or("—".to_string(), |c| {
+            format!("{:.2} / {:.1}", c.rms_um, c.max_um)
+        });
+        let _ = writeln!(
+            h,
+            "<tr><td>{name}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{offset}</td></tr>",
+            pair(a.static_error),
+            pair(a.vibration_error),
+            pair(b.static_error),
+            pair(b.vibration_error),
+        );
     }
     h.push_str("</table>\n<h2>Per feature (plane error)</h2>\n<table><tr><th>feature</th><th>original RMS</th><th>original max</th><th>shaped RMS</th><th>shaped max</th></tr>\n");
     for (name, b) in &s.features {

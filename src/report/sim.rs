@@ -36,13 +36,128 @@ pub struct ErrorStats {
     pub max_error_um: f64,
 }
 
+/// One axis' error, whole and split into its slow and its vibrating part, and (shaped runs)
+/// the static offset the command held.
+///
+/// The split is two cascaded moving averages, each two periods of the plant's lowest mode
+/// long ([`slow_filter_samples`]): the *static* part is what they pass (below about a
+/// sixth of the mode frequency: offsets against cable, friction and drag forces, slow
+/// lag), the *vibration* part the rest (the mode and anything faster are removed from the
+/// static part: the filter's zeros fall on the mode and its half multiples).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct AxisErrors {
+    /// µm.
+    pub rms_error_um: f64,
+    /// µm.
+    pub max_error_um: f64,
+    /// The error's static part.
+    pub static_error: ErrorStats,
+    /// The error's vibration part (the error minus its static part).
+    pub vibration_error: ErrorStats,
+    /// Shaped runs: the command's compensation (command − intended path) filtered the same
+    /// way: the static offset the shaping held against static forces.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub static_offset: Option<OffsetStats>,
+}
+
+impl AxisErrors {
+    /// The whole error.
+    pub fn total(&self) -> ErrorStats {
+        ErrorStats {
+            rms_error_um: self.rms_error_um,
+            max_error_um: self.max_error_um,
+        }
+    }
+}
+
+/// RMS and largest magnitude of an offset (µm).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct OffsetStats {
+    /// µm.
+    pub rms_um: f64,
+    /// µm.
+    pub max_um: f64,
+}
+
 /// Per-axis errors.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct AxesErrors {
     /// x.
-    pub x: ErrorStats,
+    pub x: AxisErrors,
     /// y.
-    pub y: ErrorStats,
+    pub y: AxisErrors,
+}
+
+/// Samples of each of the two moving averages that split an error into its static and
+/// vibration parts: two periods of the lowest natural frequency of the plant's x and y.
+pub fn slow_filter_samples(plant: &Profile) -> usize {
+    let f_hz = [&plant.axes.x.model, &plant.axes.y.model]
+        .iter()
+        .map(|m| (m.stiffness_kg_s2 / m.mass_kg).sqrt() / (2.0 * std::f64::consts::PI))
+        .filter(|f| f.is_finite() && *f > 0.0)
+        .fold(f64::INFINITY, f64::min);
+    if !f_hz.is_finite() {
+        return 1;
+    }
+    ((2.0 / f_hz) / plant.sample_time_s).round().max(1.0) as usize
+}
+
+/// Streams a signal into its static part (two cascaded moving averages of `len` samples)
+/// and the rest (the signal `len − 1` samples back, the filter's delay, minus it).
+struct SlowSplit {
+    len: usize,
+    raw: VecDeque<f64>,
+    box1: VecDeque<f64>,
+    sum1: f64,
+    box2: VecDeque<f64>,
+    sum2: f64,
+    slow: Acc,
+    fast: Acc,
+}
+
+impl SlowSplit {
+    fn new(len: usize) -> SlowSplit {
+        SlowSplit {
+            len: len.max(1),
+            raw: VecDeque::new(),
+            box1: VecDeque::new(),
+            sum1: 0.0,
+            box2: VecDeque::new(),
+            sum2: 0.0,
+            slow: Acc::default(),
+            fast: Acc::default(),
+        }
+    }
+
+    fn push(&mut self, x: f64) {
+        let l = self.len;
+        self.raw.push_back(x);
+        if self.raw.len() > 2 * l - 1 {
+            self.raw.pop_front();
+        }
+        self.box1.push_back(x);
+        self.sum1 += x;
+        if self.box1.len() > l {
+            self.sum1 -= self.box1.pop_front().unwrap_or(0.0);
+        }
+        if self.box1.len() < l {
+            return;
+        }
+        let m1 = self.sum1 / l as f64;
+        self.box2.push_back(m1);
+        self.sum2 += m1;
+        if self.box2.len() > l {
+            self.sum2 -= self.box2.pop_front().unwrap_or(0.0);
+        }
+        if self.box2.len() < l {
+            return;
+        }
+        let slow = self.sum2 / l as f64;
+        // The centre of the two averages: `l − 1` samples back (raw holds 2l − 1).
+        let centre = self.raw[self.raw.len() - l];
+        self.slow.add(slow);
+        self.fast.add(centre - slow);
+    }
 }
 
 /// Errors of one layer.
@@ -209,11 +324,18 @@ struct Gather {
     worst_layer_rms_um: f64,
     worst_layer_n: u64,
     spectrum: Vec<[f32; 2]>,
+    /// Static / vibration split of the x and y errors, and of the command's compensation.
+    split_error: [SlowSplit; 2],
+    split_offset: Option<[SlowSplit; 2]>,
+    slow_len: usize,
 }
 
 impl Gather {
-    fn new(expected_samples: u64) -> Gather {
+    fn new(expected_samples: u64, slow_len: usize) -> Gather {
         Gather {
+            split_error: [SlowSplit::new(slow_len), SlowSplit::new(slow_len)],
+            split_offset: None,
+            slow_len,
             x: Acc::default(),
             y: Acc::default(),
             plane: Acc::default(),
@@ -299,9 +421,21 @@ impl Gather {
         self.layer_k += 1;
     }
 
+    /// The command's compensation (command − intended path, mm) at the sample just added.
+    fn add_offset(&mut self, c: [f64; 2]) {
+        let len = self.slow_len;
+        let split = self
+            .split_offset
+            .get_or_insert_with(|| [SlowSplit::new(len), SlowSplit::new(len)]);
+        split[0].push(c[0]);
+        split[1].push(c[1]);
+    }
+
     fn add(&mut self, r: &RefSample, e: [f64; 2]) {
         self.x.add(e[0]);
         self.y.add(e[1]);
+        self.split_error[0].push(e[0]);
+        self.split_error[1].push(e[1]);
         let p = (e[0] * e[0] + e[1] * e[1]).sqrt();
         self.plane.add(p);
         if r.printing {
@@ -360,8 +494,16 @@ impl Gather {
             motion_law: law.name(),
             firmware_host: planned.host,
             axes: AxesErrors {
-                x: self.x.stats(),
-                y: self.y.stats(),
+                x: axis_errors(
+                    &self.x,
+                    &self.split_error[0],
+                    self.split_offset.as_ref().map(|s| &s[0]),
+                ),
+                y: axis_errors(
+                    &self.y,
+                    &self.split_error[1],
+                    self.split_offset.as_ref().map(|s| &s[1]),
+                ),
             },
             plane: self.plane.stats(),
             printing: self.printing.stats(),
@@ -393,6 +535,23 @@ impl Gather {
                 spectrum_samples: self.spectrum,
             },
         }
+    }
+}
+
+fn axis_errors(whole: &Acc, split: &SlowSplit, offset: Option<&SlowSplit>) -> AxisErrors {
+    let w = whole.stats();
+    AxisErrors {
+        rms_error_um: w.rms_error_um,
+        max_error_um: w.max_error_um,
+        static_error: split.slow.stats(),
+        vibration_error: split.fast.stats(),
+        static_offset: offset.map(|o| {
+            let s = o.slow.stats();
+            OffsetStats {
+                rms_um: s.rms_error_um,
+                max_um: s.max_error_um,
+            }
+        }),
     }
 }
 
@@ -602,7 +761,7 @@ fn original_run<R: BufRead>(
 ) -> Result<(RunReport, Vec<String>), ReportError> {
     let mut printer = VirtualPrinter::from_profile(plant, sim)?;
     let mut started = false;
-    let mut g = Gather::new(expected_samples);
+    let mut g = Gather::new(expected_samples, slow_filter_samples(plant));
     let mut cur = (0u16, 0u32);
     let mut last_e = f64::NEG_INFINITY;
     let mut batch = Vec::new();
@@ -706,7 +865,7 @@ where
             };
             let mut printer = VirtualPrinter::from_profile(plant, sim)?;
             let mut started = false;
-            let mut g = Gather::new(expected_samples);
+            let mut g = Gather::new(expected_samples, slow_filter_samples(plant));
             let mut rec = TimeMapRecord::read(&mut time_map)?;
             // Mapping state: original time at the shaped time `anchor_shaped`.
             let (mut anchor_shaped, mut anchor_orig) = (0.0f64, 0.0f64);
@@ -757,6 +916,7 @@ where
                         let mut r = r;
                         r.t_s = t_orig;
                         g.add(&r, [y[0] - xy[0], y[1] - xy[1]]);
+                        g.add_offset([s.pos[0] - xy[0], s.pos[1] - xy[1]]);
                     }
                 }
                 if let Some((_, t1, _, b)) = span {
