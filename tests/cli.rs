@@ -442,3 +442,51 @@ fn binary_gcode_is_refused_naming_the_slicer_setting() {
     // The input is untouched.
     assert_eq!(std::fs::read(&input).unwrap(), bytes);
 }
+
+#[test]
+fn a_file_that_shapes_into_nothing_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("shaped.gcode");
+    // Empty, or only comments: an error, nothing written.
+    for (name, text) in [
+        ("empty.gcode", ""),
+        ("comments.gcode", "; a note\n\n;another\n"),
+    ] {
+        let input = dir.path().join(name);
+        std::fs::write(&input, text).unwrap();
+        let assert = bin().arg(&input).arg("-o").arg(&out).assert().failure();
+        let err = String::from_utf8_lossy(&assert.get_output().stderr).to_string();
+        assert!(
+            err.contains(name)
+                && err.contains("no G-code command")
+                && err.contains("nothing written"),
+            "{err}"
+        );
+        assert!(!out.exists(), "{name}: nothing may be written");
+        assert_eq!(std::fs::read_to_string(&input).unwrap(), text);
+    }
+    // Commands but no x/y move (a heater macro, a z/e-only test): written as it was, with
+    // a warning; exit 0 (a post-processing hook must not fail a legitimate file).
+    let input = dir.path().join("heat.gcode");
+    let text = "M104 S200\nG28\nG1 Z5 F300\nG1 E5 F100\n";
+    std::fs::write(&input, text).unwrap();
+    let assert = bin().arg(&input).arg("-o").arg(&out).assert().success();
+    let err = String::from_utf8_lossy(&assert.get_output().stderr).to_string();
+    assert!(
+        err.contains("warning") && err.contains("heat.gcode") && err.contains("nothing was shaped"),
+        "{err}"
+    );
+    let shaped = std::fs::read_to_string(&out).unwrap();
+    for l in text.lines() {
+        assert!(shaped.contains(l), "{l} kept");
+    }
+    // Quiet means quiet.
+    let assert = bin()
+        .arg(&input)
+        .arg("-o")
+        .arg(&out)
+        .arg("-q")
+        .assert()
+        .success();
+    assert!(assert.get_output().stderr.is_empty());
+}

@@ -304,6 +304,22 @@ fn progress_bar(path: &Path, quiet: bool) -> Option<indicatif::ProgressBar> {
     Some(pb)
 }
 
+/// Lines of `input` that have a command (G/M/T codes, firmware macros).
+fn count_commands(input: &Path) -> anyhow::Result<u64> {
+    let mut reader = crate::gcode::LineReader::new(BufReader::new(open_input(input)?));
+    let mut st = crate::gcode::Statement::default();
+    let mut n = 0;
+    while let Some((_, line, _)) = reader
+        .next_line()
+        .with_context(|| format!("reading {}", input.display()))?
+    {
+        if crate::gcode::lex_line(line, &mut st).is_ok() && st.command.is_some() {
+            n += 1;
+        }
+    }
+    Ok(n)
+}
+
 /// Shapes `input` into `dest` (atomically; `dest` may be `input` for in-place), and
 /// returns the report when asked for one.
 pub fn shape_file(
@@ -546,6 +562,23 @@ pub fn shape_file(
     } else {
         None
     };
+    if stats.lines_rewritten == 0 {
+        // Nothing was shaped: never say nothing about it.
+        let commands = count_commands(input)?;
+        if commands == 0 {
+            anyhow::bail!(
+                "{}: no G-code command in its {} lines (empty, or only comments): nothing to shape (nothing written)",
+                input.display(),
+                stats.lines_in
+            );
+        }
+        if !job.quiet && job.controller != Controller::None {
+            eprintln!(
+                "warning: {}: no G0/G1/G2/G3 move in x or y among its {commands} commands: nothing was shaped, the output is the input as written (is this the slicer's G-code of a print?)",
+                input.display()
+            );
+        }
+    }
     out.commit()?;
     if !job.quiet && stats.peak_segments_per_s as f64 > stats.max_segments_per_s {
         eprintln!(
