@@ -97,14 +97,15 @@ pub struct HybridConfig {
 
 /// The improved controller's memory (s). With the paper's infinite memory the estimate
 /// kept moving for the whole of an 11-hour print: the ridge's largest eigenvalue grew in
-/// proportion to the samples (λ ever smaller beside it), the weight the model put on its
-/// own past errors (Σ ŵ_epb) rose from 0.23 after 3 minutes to 0.60 after 7.4 hours while
-/// the physics-informed features lost weight, so the window recursion on predicted errors
-/// (gain 1/(1 − Σ ŵ_epb)) amplified more and more, until the command went 9.8 mm off the
-/// path 7 hours in (docs/CONTROL.md, "Any print length"). Ten minutes of data is
-/// 30 000 batches: plenty for 17 weights, and the estimate is a function of the last
-/// minutes of the print only, the same after 10 minutes as after 10 hours.
-pub const IMPROVED_MEMORY_S: f64 = 600.0;
+/// proportion to the samples (λ ever smaller beside it), and the weight the model put on
+/// its own past errors (Σ ŵ_epb) rose from 0.23 after 3 minutes to 0.96 (x) and 0.99 (y)
+/// at the end while the physics-informed features lost 20–50× of their weight, so the
+/// window recursion on predicted errors (static gain 1/(1 − Σ ŵ_epb)) amplified more and
+/// more, until the command went 9.8 mm off the path 7 hours in (docs/CONTROL.md, "Any
+/// print length"). With a memory the estimate is a function of the last half hour of the
+/// print only: the same after 1 hour as after 11. Half an hour keeps prints shorter than
+/// that as they were (10 minutes cost the 36-minute Klipper sample 20 % of its x RMS).
+pub const IMPROVED_MEMORY_S: f64 = 1800.0;
 
 impl HybridConfig {
     /// The paper's controller (Section IV): q = 4, p = 50, 5 warm-up batches; λ (not given
@@ -220,10 +221,10 @@ impl Weights {
         }
     }
 
-    /// Whether the recursion on predicted errors is a clear contraction:
-    /// Σ|ŵ_epb| < [`ERROR_RECURSION_L1_LIMIT`] (false for NaN weights).
+    /// Whether the recursion on predicted errors keeps a bounded static gain:
+    /// Σ ŵ_epb < [`ERROR_RECURSION_DC_LIMIT`] (false for NaN weights).
     pub fn error_recursion_contracts(&self) -> bool {
-        self.epb.iter().map(|x| x.abs()).sum::<f64>() < ERROR_RECURSION_L1_LIMIT
+        self.epb.iter().sum::<f64>() < ERROR_RECURSION_DC_LIMIT
     }
 
     /// ŷ_h over a window (Eq. 3 applied recursively, the map of Eq. 17): `v` is ŷ_pb on the
@@ -372,11 +373,12 @@ pub const SANITY_MARGIN_MM: f64 = 0.05;
 /// Largest relative difference between the learnt model's and the physics model's response
 /// to a basis function that the hybrid solve accepts.
 pub const GAIN_TOLERANCE: f64 = 0.3;
-/// Largest Σ|ŵ_epb| the hybrid solve accepts: below 1 the recursion on predicted errors
-/// is a contraction, so over a window it amplifies the bias and the error history by at
-/// most 1/(1 − Σ|ŵ_epb|) = 5×. With a finite memory the improved model stayed at 0.25–0.49
-/// for a whole 11-hour print; with the paper's infinite memory Σ ŵ_epb crept to 0.99.
-pub const ERROR_RECURSION_L1_LIMIT: f64 = 0.8;
+/// Largest Σ ŵ_epb the hybrid solve accepts: the recursion on predicted errors turns a
+/// constant input (the bias, a steady ŷ_pb term) into 1/(1 − Σ ŵ_epb) times as much, so at
+/// this limit the learnt model's static gain is at most 10×. With the paper's infinite
+/// memory Σ ŵ_epb crept to 0.96–0.99 over an 11-hour print (gain 25–70×) before the command
+/// left the path; with a finite memory it stayed at 0.19–0.32 for the whole print.
+pub const ERROR_RECURSION_DC_LIMIT: f64 = 0.9;
 
 /// A measured batch of a recording.
 #[derive(Debug, Clone, Copy)]
@@ -844,7 +846,7 @@ impl HybridFbf {
     ///
     /// `None` when the learnt model's response to the command differs from the physics
     /// model's by more than [`GAIN_TOLERANCE`] (relative, over the window), or its error
-    /// recursion is not a clear contraction ([`ERROR_RECURSION_L1_LIMIT`]): a data-driven
+    /// recursion is near an integrator ([`ERROR_RECURSION_DC_LIMIT`]): a data-driven
     /// model that claims the command has lost (or multiplied) its effect — or whose error
     /// recursion is near instability — would turn the solve into an explosion. The caller
     /// then uses standard FBF for the batch.
@@ -1206,9 +1208,14 @@ mod tests {
     fn a_near_integrating_error_recursion_is_not_used() {
         let mut w = weights(4, 10);
         assert!(w.error_recursion_contracts(), "{:?}", w.epb);
-        let l1: f64 = w.epb.iter().map(|x| x.abs()).sum();
-        w.epb[0] += ERROR_RECURSION_L1_LIMIT - l1;
+        let sum: f64 = w.epb.iter().sum();
+        w.epb[0] += ERROR_RECURSION_DC_LIMIT - sum;
         assert!(!w.error_recursion_contracts());
+        // Alternating weights of a large total size but a small sum are not integrators.
+        w.epb = (0..10)
+            .map(|l| if l % 2 == 0 { 0.6 } else { -0.5 })
+            .collect();
+        assert!(w.error_recursion_contracts());
         w.epb[0] = f64::NAN;
         assert!(!w.error_recursion_contracts());
     }
