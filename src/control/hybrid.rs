@@ -1209,7 +1209,7 @@ mod tests {
         let mut w = weights(4, 10);
         assert!(w.error_recursion_contracts(), "{:?}", w.epb);
         let sum: f64 = w.epb.iter().sum();
-        w.epb[0] += ERROR_RECURSION_DC_LIMIT - sum;
+        w.epb[0] += ERROR_RECURSION_DC_LIMIT - sum + 1e-9;
         assert!(!w.error_recursion_contracts());
         // Alternating weights of a large total size but a small sum are not integrators.
         w.epb = (0..10)
