@@ -1,8 +1,9 @@
 //! The main job end to end (`cargo bench --bench shape`): parse, plan, shape both axes and
 //! write the shaped G-code, in memory, for the largest shared real file (3DBenchy,
 //! PrusaSlicer 2.3.3: a 1 h 02 min 53 s print as planned with the default profile).
-//! Real-time factor = print duration / time per iteration; the figures are printed once
-//! before the measurements.
+//! Real-time factor = print duration / time per iteration; the figures (best of three, with
+//! the hybrid job's ratio to the fbs job in the same run) are printed before the
+//! measurements. The hybrid job runs its two axes on two threads.
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -37,14 +38,24 @@ fn benches(c: &mut Criterion) {
     let p = Profile::default_profile();
     let mut g = c.benchmark_group("shape_benchy");
     g.sample_size(10);
+    let mut fbs_s = f64::NAN;
     for name in ["fbs", "hybrid"] {
         let controller = Controller::from_name(name).unwrap();
-        let t0 = Instant::now();
-        let (_, print_s) = shape(&input, &p, controller);
-        let dt = t0.elapsed().as_secs_f64();
+        // Best of three one-shot runs, for the same-run ratio (the machine's speed cancels).
+        let mut dt = f64::INFINITY;
+        let mut print_s = 0.0;
+        for _ in 0..3 {
+            let t0 = Instant::now();
+            print_s = shape(&input, &p, controller).1;
+            dt = dt.min(t0.elapsed().as_secs_f64());
+        }
+        if name == "fbs" {
+            fbs_s = dt;
+        }
         eprintln!(
-            "{name}: {print_s:.0} s print shaped in {dt:.2} s = {:.0}× real time",
-            print_s / dt
+            "{name}: {print_s:.0} s print shaped in {dt:.2} s = {:.0}× real time, {:.2}× the fbs job",
+            print_s / dt,
+            dt / fbs_s
         );
         g.bench_function(name, |b| {
             b.iter(|| black_box(shape(&input, &p, controller)))
