@@ -217,11 +217,18 @@ impl SCurve {
             }
             // Never overshoot: near v_lo a ramp's length grows like √Δv, so the root can
             // lie between two adjacent floats; take the side that fits and cruise the rest.
-            if need(vp) > length {
-                lo
-            } else {
-                vp
+            // Newton may converge from above, leaving `lo` at v_lo (a move of no duration):
+            // step down from vp instead, by the overshoot and then doubling steps.
+            let mut fit = vp;
+            let mut step = (fit * f64::EPSILON).max(
+                (need(fit) - length)
+                    / (ramp_distance_slope(v0, fit, a, j) + ramp_distance_slope(v1, fit, a, j)),
+            );
+            while need(fit) > length && fit > lo {
+                fit -= step;
+                step *= 2.0;
             }
+            fit.max(lo)
         };
         let mut curve = SCurve {
             phases: [Phase::default(); 7],
@@ -394,6 +401,22 @@ mod tests {
         assert_eq!(c.a_peak, A);
     }
 
+    #[test]
+    fn a_peak_speed_found_from_above_still_moves() {
+        // A BambuStudio travel (11.2 mm at M204 S500, from and to rest: an extruder-only
+        // move on either side): Newton converges on the peak speed from above, so its
+        // lower bracket stays at rest. The profile once fell back to it and the move took
+        // no time at all (the planned path jumped 11 mm in one sample).
+        let (l, a, j) = (11.205580, 500.0, 1311361.0);
+        let c = SCurve::plan(l, 0.0, 0.0, 327.84, a, j);
+        let v = max_reachable_speed(0.0, l / 2.0, a, j);
+        assert!(c.v_peak > 0.0 && (c.v_peak - v).abs() < 1e-6 * v, "{c:?}");
+        let t_min = 2.0 * 2.0 * (l / 2.0) / v; // the mean speed of a ramp is at most v/2
+        assert!(c.duration_s >= 0.99 * t_min, "{} s", c.duration_s);
+        let (s, v_end, _) = c.eval(c.duration_s);
+        assert!((s - l).abs() < 1e-9 && v_end.abs() < 1e-6);
+    }
+
     proptest! {
         #[test]
         fn reachable_speed_inverts_ramp_distance(v in 0.0f64..300.0, l in 1e-4f64..100.0,
@@ -428,7 +451,9 @@ mod tests {
             let v0 = f0 * vmax.min(max_entry_speed(v1_max, l, a, j));
             let v1 = best_exit_speed(v0, v1_max, l, a, j);
             let c = SCurve::plan(l, v0, v1, vmax, a, j);
-            let (s_end, v_end, a_end) = c.phases().last().map(|p| p.eval(c.phase_end(c.phases().len() - 1) - p.t0)).unwrap_or((l, v1, 0.0));
+            // A move of some length takes some time (its phases cover it).
+            prop_assert!(!c.phases().is_empty() && c.duration_s > 0.0, "{c:?}");
+            let (s_end, v_end, a_end) = c.phases().last().map(|p| p.eval(c.phase_end(c.phases().len() - 1) - p.t0)).unwrap();
             prop_assert!((s_end - l).abs() <= 1e-9 * l.max(1.0), "s_end={s_end} l={l}");
             prop_assert!((v_end - v1).abs() <= 1e-9 * vmax);
             prop_assert!(a_end.abs() <= 1e-6 * a);
