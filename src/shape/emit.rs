@@ -46,6 +46,8 @@ pub struct SegmentWriter {
     pub clamped: u64,
     /// The velocity limit set in the firmware (mm/min).
     pub max_feed_mm_min: f64,
+    /// The firmware's speed limit of extruder-only moves (mm/min of filament).
+    pub max_extrude_only_feed_mm_min: f64,
     /// Output lines written (for the time map).
     pub lines_out: u64,
     /// Per-second segment counts (segment start times binned by whole seconds of shaped time).
@@ -224,6 +226,7 @@ impl SegmentWriter {
             segments: 0,
             clamped: 0,
             max_feed_mm_min: 60.0 * max_velocity_mm_s,
+            max_extrude_only_feed_mm_min: f64::INFINITY,
             lines_out: 0,
             rate: SegmentRate::default(),
             budget: None,
@@ -244,6 +247,13 @@ impl SegmentWriter {
     /// Feedrates account for the firmware accelerating into each segment at `accel_mm_s2`.
     pub fn with_accel(mut self, accel_mm_s2: f64) -> SegmentWriter {
         self.accel_mm_s2 = Some(accel_mm_s2);
+        self
+    }
+
+    /// Extruder-only segments are kept at or below the firmware's extrude-only speed limit
+    /// (`max_extrude_only_velocity`, mm/s of filament).
+    pub fn with_extrude_only_velocity(mut self, velocity_mm_s: f64) -> SegmentWriter {
+        self.max_extrude_only_feed_mm_min = 60.0 * velocity_mm_s;
         self
     }
 
@@ -483,8 +493,14 @@ impl SegmentWriter {
         // the limit would not be obeyed. Clamped segments are counted.
         let unit = if frame.inches { 25.4 } else { 1.0 };
         let mult = frame.feed_multiplier.max(1e-9);
+        let extrude_only = len == 0.0;
         let raw = match b.feed {
             Some(f) => f,
+            // The x/y command holds still (within the rounding) while filament moves: the
+            // firmware runs an extruder-only move, entered and left at rest (Klipper joins
+            // no other move to one), at the speed its filament needs — not at the speed of
+            // the segment before, which for a travel is far over the extruder's limit.
+            None if extrude_only => dist * unit / dt.max(1e-9) * 60.0 / unit / mult,
             None => {
                 // Speed the segment needs (mm/s). The firmware enters it at the previous
                 // segment's speed and accelerates to its feedrate at the acceleration set:
@@ -503,7 +519,12 @@ impl SegmentWriter {
                 v * 60.0 / unit / mult
             }
         };
-        let (lo, hi) = (MIN_FEED_MM_MIN / unit, self.max_feed_mm_min / unit);
+        let max_feed = if extrude_only {
+            self.max_extrude_only_feed_mm_min.min(self.max_feed_mm_min)
+        } else {
+            self.max_feed_mm_min
+        };
+        let (lo, hi) = (MIN_FEED_MM_MIN / unit, max_feed / unit);
         if raw > hi {
             self.clamped += 1;
         }
@@ -634,6 +655,49 @@ mod tests {
         let text = String::from_utf8(out).unwrap();
         assert_eq!(text, "G1 X5 Y0 E.2 F3000\n");
         assert_eq!(spans, vec![(0.0, 0.1)]);
+    }
+
+    #[test]
+    fn filament_moved_while_the_head_holds_still_runs_at_its_own_speed() {
+        // A travel at 250 mm/s, then 5 ms in which x/y stay within the 1 µm rounding while
+        // 0.0064 mm of filament moves (the shaped command settling as a print starts):
+        // an extruder-only move for the firmware, at 1.28 mm/s of filament — once written
+        // at the travel's feed (F22500 clamped), which the firmware refuses to run so fast.
+        let mut w = SegmentWriter::new([0.0; 4], 0.001, 250.0)
+            .with_accel(12000.0)
+            .with_extrude_only_velocity(80.0);
+        let travel: Vec<Point> = (1..=40)
+            .map(|k| Point {
+                t_s: k as f64 * 0.001,
+                pos: [k as f64 * 0.25, 0.0, 0.0, 0.0],
+                feed: None,
+            })
+            .collect();
+        let hold = Point {
+            t_s: 0.045,
+            pos: [10.0002, 0.0, 0.0, 0.0064],
+            feed: None,
+        };
+        let mut out = Vec::new();
+        let (mut spans, mut clock) = (Vec::new(), 0.0);
+        w.write_points(&mut out, 0.0, &travel, &frame(), &mut spans, &mut clock)
+            .unwrap();
+        w.write_points(&mut out, 0.04, &[hold], &frame(), &mut spans, &mut clock)
+            .unwrap();
+        let text = String::from_utf8(out).unwrap();
+        assert_eq!(text, "G1 X10 Y0 F15000\nG1 E.0064 F76.8\n");
+        // Faster than the extrude-only limit allows: held to it (and counted).
+        let mut w = SegmentWriter::new([0.0; 4], 0.001, 250.0).with_extrude_only_velocity(80.0);
+        let fast = Point {
+            t_s: 0.001,
+            pos: [0.0, 0.0, 0.0, 0.5],
+            feed: None,
+        };
+        let mut out = Vec::new();
+        w.write_points(&mut out, 0.0, &[fast], &frame(), &mut spans, &mut clock)
+            .unwrap();
+        assert_eq!(String::from_utf8(out).unwrap(), "G1 X0 Y0 E.5 F4800\n");
+        assert_eq!(w.clamped, 1);
     }
 
     #[test]

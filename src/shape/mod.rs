@@ -595,6 +595,7 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
                 }
             })
             .with_accel(shaped_limits(model).acceleration_mm_s2)
+            .with_extrude_only_velocity(model.extruder.max_extrude_only_velocity_mm_s)
             .with_range(std::array::from_fn(|i| {
                 let l = model.axes.limits()[i];
                 (l.position_min_mm, l.position_max_mm)
