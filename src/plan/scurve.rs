@@ -402,6 +402,17 @@ mod tests {
     }
 
     #[test]
+    fn a_peak_speed_found_from_above_is_kept_between_corners_too() {
+        // Entered and left at a corner speed, the same fall-back made the move crawl at
+        // that speed over its whole length (the paper printer planned the KISSlicer file
+        // 17 % slower than it runs).
+        let (l, v, a, j) = (11.205580, 2.0, 500.0, 1311361.0);
+        let c = SCurve::plan(l, v, v, 327.84, a, j);
+        let ramps = 2.0 * ramp_distance_mm(v, c.v_peak, a, j);
+        assert!(c.v_peak > 10.0 * v && (ramps - l).abs() < 1e-6 * l, "{c:?}");
+    }
+
+    #[test]
     fn a_peak_speed_found_from_above_still_moves() {
         // A BambuStudio travel (11.2 mm at M204 S500, from and to rest: an extruder-only
         // move on either side): Newton converges on the peak speed from above, so its
@@ -458,6 +469,12 @@ mod tests {
             prop_assert!((v_end - v1).abs() <= 1e-9 * vmax);
             prop_assert!(a_end.abs() <= 1e-6 * a);
             prop_assert!(c.v_peak <= vmax * (1.0 + 1e-12));
+            // Below the cruise limit, the peak is the highest the length allows: the ramps
+            // take all of it (a move never crawls at its entry or exit speed).
+            if c.v_peak < vmax * (1.0 - 1e-9) {
+                let ramps = ramp_distance_mm(v0, c.v_peak, a, j) + ramp_distance_mm(c.v_peak, v1, a, j);
+                prop_assert!(ramps >= l * (1.0 - 1e-6), "ramps {ramps} of {l}: {c:?}");
+            }
             prop_assert!(c.a_peak <= a * (1.0 + 1e-12));
             for p in c.phases() {
                 prop_assert!(p.j.abs() <= j);
