@@ -363,3 +363,36 @@ fn a_command_that_leaves_the_path_is_never_written() {
         .code(1)
         .stderr(predicate::str::contains("off the path"));
 }
+
+#[test]
+fn homing_moves_are_not_counted_as_tracking_error() {
+    // A few printed lines, then `G28 X0`. The firmware homes with the acceleration the
+    // shaped file sets (raised so its segments run as timed), the intended path with the
+    // profile's: compared point for point, the homing move alone once made the shaped x
+    // error ten times the original's (78 µm RMS, 489 µm max against 7.8 µm, 61 µm).
+    let dir = tempfile::tempdir().unwrap();
+    let f = dir.path().join("home.gcode");
+    let mut g = String::from("G21\nG90\nM83\nG28\nG1 Z0.2 F600\nG1 X20 Y20 F6000\n");
+    for k in 0..30 {
+        g.push_str(&format!("G1 X{} Y{} E0.5 F3000\n", 20 + 60 * (k % 2), 20 + 2 * k));
+    }
+    g.push_str("G28 X0\nG1 Z10 F600\n");
+    std::fs::write(&f, g).unwrap();
+    let report = dir.path().join("r.json");
+    bin()
+        .arg(&f)
+        .arg("-o")
+        .arg(dir.path().join("s.gcode"))
+        .args(["--controller", "fbs", "-q", "--report"])
+        .arg(&report)
+        .assert()
+        .success();
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    let rms = |run: &str| r[run]["axes"]["x"]["rms_error_um"].as_f64().unwrap();
+    assert!(
+        rms("shaped") < rms("original"),
+        "x RMS {} → {} µm",
+        rms("original"),
+        rms("shaped")
+    );
+}

@@ -10,6 +10,12 @@
 //! point, not smeared by the accumulated time shift. Both streams run chunk by chunk in
 //! bounded memory: the original in a second thread feeding the reference through a
 //! bounded channel.
+//!
+//! Homing moves (`G28`) are simulated but not compared: no sample of a homing move in
+//! either run, nor a shaped sample while the intended path homes. The firmware runs them
+//! itself with whatever acceleration is set (the shaped file raises it so its segments run
+//! as timed, so it homes sooner), no part is printed there, and the intended path is no
+//! reference for them.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::io::{BufRead, Read};
@@ -21,8 +27,8 @@ use crate::gcode::{lex_line, LineReader, Statement};
 use crate::model::{ModelError, SimOptions, VirtualPrinter};
 use crate::plan::firmware::HostStats;
 use crate::plan::{
-    Interpreter, ItemSink, Law, PlanError, PlanItem, Planner, Sample, SampleSink, Sampler,
-    StopReason,
+    Interpreter, ItemSink, Law, MoveKind, PlanError, PlanItem, Planner, Sample, SampleSink,
+    Sampler, StopReason,
 };
 use crate::profile::Profile;
 use crate::shape::TimeMapRecord;
@@ -183,6 +189,8 @@ pub struct RefSample {
     pub layer: u32,
     /// Whether the intended motion extrudes here.
     pub printing: bool,
+    /// Whether the intended motion is a homing move here (not compared).
+    pub homing: bool,
 }
 
 /// Gathers error statistics sample by sample.
@@ -555,6 +563,7 @@ fn plan_stream<R: BufRead>(
 /// Annotates samples with the feature and layer in force at their line.
 fn annotate(
     samples: &[Sample],
+    homing: bool,
     ann: &mut Annotations,
     cur: &mut (u16, u32),
     last_e: &mut f64,
@@ -576,6 +585,7 @@ fn annotate(
             feature: cur.0,
             layer,
             printing,
+            homing,
         });
     }
 }
@@ -607,8 +617,8 @@ fn original_run<R: BufRead>(
     let mut last_e = f64::NEG_INFINITY;
     let mut batch = Vec::new();
     let law = Law::of_profile(profile);
-    let planned = plan_stream(input, profile, law, |_, samples, ann| {
-        annotate(samples, ann, &mut cur, &mut last_e, &mut batch);
+    let planned = plan_stream(input, profile, law, |item, samples, ann| {
+        annotate(samples, is_homing(item), ann, &mut cur, &mut last_e, &mut batch);
         for r in &batch {
             let y = if started {
                 printer.step(r.xy)
@@ -616,7 +626,9 @@ fn original_run<R: BufRead>(
                 started = true;
                 printer.start(r.xy).unwrap_or(r.xy)
             };
-            g.add(r, [y[0] - r.xy[0], y[1] - r.xy[1]]);
+            if !r.homing {
+                g.add(r, [y[0] - r.xy[0], y[1] - r.xy[1]]);
+            }
         }
         if let Some(tx) = &reference {
             if !batch.is_empty() {
@@ -631,6 +643,11 @@ fn original_run<R: BufRead>(
         g.finish(&planned.names, &planned, law),
         planned.names.clone(),
     ))
+}
+
+/// Whether a planned item is a homing move (run by the firmware, not compared).
+fn is_homing(item: &PlanItem) -> bool {
+    matches!(item, PlanItem::Move(pm) if pm.mv.kind == MoveKind::Homing)
 }
 
 /// The intended path, read from the original's stream, at any original time.
@@ -722,6 +739,7 @@ where
                         span = Some((t0, t1, r.t_a_s, r.t_b_s));
                     }
                 }
+                let homing = is_homing(item);
                 // A firmware stall (a dwell the file does not have: line 0) is time at
                 // rest that stands for no original time.
                 let stall = match item {
@@ -756,7 +774,11 @@ where
                     if let Some((r, xy)) = window.at(t_orig) {
                         let mut r = r;
                         r.t_s = t_orig;
-                        g.add(&r, [y[0] - xy[0], y[1] - xy[1]]);
+                        // Homing in either run: the shaped file homes faster (and is at
+                        // rest sooner) than the intended path does.
+                        if !homing && !r.homing {
+                            g.add(&r, [y[0] - xy[0], y[1] - xy[1]]);
+                        }
                     }
                 }
                 if let Some((_, t1, _, b)) = span {
