@@ -26,7 +26,7 @@ fn windows(cfg: FbfConfig) -> Vec<Vec<f64>> {
 }
 
 fn benches(c: &mut Criterion) {
-    let p = Profile::default_profile();
+    let p = Profile::paper_profile();
     let ts = p.sample_time_s;
     let mut g = c.benchmark_group("per_batch");
     for (name, cfg, hybrid) in [

@@ -2,7 +2,7 @@
 //!
 //! `cargo bench --bench gcode`. Inputs are the largest real file in tests/data/gcode
 //! (PrusaSlicer 3DBenchy, 1.9 MB) and that print twice over (a 2 h 05 min print at the
-//! default profile, 7.5 M samples), the "2-hour print".
+//! paper printer's limits, 7.5 M samples), the "2-hour print".
 
 use std::hint::black_box;
 use std::path::Path;
@@ -50,7 +50,8 @@ fn plan_and_sample(data: &[u8], profile: &Profile) -> (f64, u64) {
 
 fn benches(c: &mut Criterion) {
     let data = largest_file();
-    let profile = Profile::default_profile();
+    // The paper printer, as in docs/PERFORMANCE.md (the default plans faster: fewer samples).
+    let profile = Profile::paper_profile();
     let mut g = c.benchmark_group("parse");
     g.throughput(Throughput::Bytes(data.len() as u64));
     g.bench_function("lex_largest_file", |b| {

@@ -3,7 +3,8 @@
 //! `cargo bench --bench model`. Throughput is in command samples per second; at Ts = 1 ms,
 //! N samples/s is N/1000 times real time. Before the criterion runs, a short report gives
 //! the same figures in CPU time of the benchmark thread (Linux), which stays meaningful
-//! when other jobs share the cores and wall-clock timings wander.
+//! when other jobs share the cores and wall-clock timings wander. The axis is the paper
+//! printer's x axis with its plant (docs/PERFORMANCE.md measures that one).
 
 use std::hint::black_box;
 
@@ -30,7 +31,7 @@ fn command(n: usize) -> Vec<f64> {
 }
 
 fn bench_models(c: &mut Criterion) {
-    let profile = Profile::default_profile();
+    let profile = Profile::paper_profile();
     let ts = profile.sample_time_s;
     let n = 10_000;
     let u = command(n);
@@ -130,7 +131,7 @@ fn cpu_time_report() {
     if thread_cpu_ns().is_none() {
         return;
     }
-    let profile = Profile::default_profile();
+    let profile = Profile::paper_profile();
     let ts = profile.sample_time_s;
     let u = command(10_000);
     let reps = 100;

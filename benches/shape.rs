@@ -1,6 +1,7 @@
 //! The main job end to end (`cargo bench --bench shape`): parse, plan, shape both axes and
 //! write the shaped G-code, in memory, for the largest shared real file (3DBenchy,
-//! PrusaSlicer 2.3.3: a 1 h 02 min 53 s print as planned with the default profile).
+//! PrusaSlicer 2.3.3: a 1 h 02 min 53 s print as planned with the paper printer's profile, as in
+//! docs/PERFORMANCE.md).
 //! Real-time factor = print duration / time per iteration; the figures are printed once
 //! before the measurements.
 
@@ -34,7 +35,7 @@ fn shape(input: &[u8], p: &Profile, controller: Controller) -> (usize, f64) {
 
 fn benches(c: &mut Criterion) {
     let input = std::fs::read(FILE).unwrap();
-    let p = Profile::default_profile();
+    let p = Profile::paper_profile();
     let mut g = c.benchmark_group("shape_benchy");
     g.sample_size(10);
     for name in ["fbs", "hybrid"] {

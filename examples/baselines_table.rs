@@ -7,7 +7,7 @@ use hfbf_gcode::model::SimOptions;
 use hfbf_gcode::profile::Profile;
 
 fn main() {
-    let p = Profile::default_profile();
+    let p = Profile::paper_profile();
     let cases = [PaperCase::Staircase, PaperCase::Spiral];
     let refs: Vec<Vec<f64>> = cases
         .iter()

@@ -6,7 +6,7 @@ use hfbf_gcode::model::{DiscreteAxis, SimOptions};
 use hfbf_gcode::profile::Profile;
 
 fn main() {
-    let p = Profile::default_profile();
+    let p = Profile::paper_profile();
     let mut linear = p.axes.x.clone();
     linear.effects.clear();
     for case in [PaperCase::Staircase, PaperCase::Spiral] {

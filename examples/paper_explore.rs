@@ -29,7 +29,7 @@ fn main() {
     };
     let dwell = env("DWELL", 0.5);
     let verbose = env("VERBOSE", 0.0) > 0.0;
-    let p = Profile::default_profile();
+    let p = Profile::paper_profile();
     for case in [PaperCase::Staircase, PaperCase::Spiral] {
         let r = reference(
             case,

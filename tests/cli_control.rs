@@ -24,6 +24,11 @@ fn json(out: &[u8]) -> serde_json::Value {
     serde_json::from_slice(out).unwrap()
 }
 
+/// The paper's printer (Section IV), whose staircase these tests track.
+fn paper_profile() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("machine-profiles/paper-3d-printer.json")
+}
+
 #[test]
 fn track_reports_each_axis_per_the_contract() {
     let dir = tempfile::tempdir().unwrap();
@@ -32,6 +37,8 @@ fn track_reports_each_axis_per_the_contract() {
     let out = bin()
         .args(["track", "--controller", "fbs", "--json", "--reference"])
         .arg(&r)
+        .arg("--profile")
+        .arg(paper_profile())
         .arg("--out")
         .arg(&out_csv)
         .assert()
@@ -64,7 +71,9 @@ fn hybrid_beats_standard_and_plant_effects_matter() {
     let rms = |controller: &str, plant: Option<&Path>| -> f64 {
         let mut cmd = bin();
         cmd.args(["track", "--json", "--controller", controller, "--reference"])
-            .arg(&r);
+            .arg(&r)
+            .arg("--profile")
+            .arg(paper_profile());
         if let Some(p) = plant {
             cmd.arg("--plant").arg(p);
         }
@@ -81,7 +90,7 @@ fn hybrid_beats_standard_and_plant_effects_matter() {
     );
     // Without effects the plant is the model: standard FBF leaves only the basis error.
     let mut v: serde_json::Value =
-        serde_json::from_str(hfbf_gcode::profile::DEFAULT_PROFILE_JSON).unwrap();
+        serde_json::from_str(hfbf_gcode::profile::PAPER_PROFILE_JSON).unwrap();
     v["axes"]["x"]["effects"] = serde_json::json!([]);
     let linear = dir.path().join("linear.json");
     std::fs::write(&linear, v.to_string()).unwrap();

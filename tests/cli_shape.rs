@@ -14,6 +14,13 @@ fn cube() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("gcode-samples/cube.gcode")
 }
 
+/// A bundled profile by file stem.
+fn bundled(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("machine-profiles")
+        .join(format!("{name}.json"))
+}
+
 /// Lines the shaping must keep: everything that is not a motion command.
 fn kept_lines(text: &str) -> Vec<&str> {
     text.lines()
@@ -131,8 +138,11 @@ fn hybrid_shaping_keeps_every_other_line_and_every_extrusion_and_reduces_the_err
     assert!(!r["shaped"]["worst"].as_array().unwrap().is_empty());
     let printing_before = r["original"]["printing"]["rms_error_um"].as_f64().unwrap();
     let printing_after = r["shaped"]["printing"]["rms_error_um"].as_f64().unwrap();
+    // On the default printer (micrometres of static error, tens of micrometres of ringing)
+    // the error while printing falls to an eighth (45 → 5.7 µm on this cube); on the
+    // paper's plant, whose cable term is millimetres, it fell to a twentieth.
     assert!(
-        printing_after < 0.05 * printing_before,
+        printing_after < 0.2 * printing_before,
         "{printing_before} → {printing_after}"
     );
     // The shaped file runs as long as the original, within a few per cent.
@@ -166,14 +176,21 @@ fn in_place_replaces_the_file_and_bad_input_leaves_it_untouched() {
     let dir = tempfile::tempdir().unwrap();
     let f = dir.path().join("part.gcode");
     std::fs::write(&f, "G21\nG90\nG1 X10 Y5 F3000\nG1 X20 Y5\nM400\n").unwrap();
-    bin().args(["--in-place", "-q"]).arg(&f).assert().success();
+    let profile = bundled("generic-printer");
+    bin()
+        .args(["--in-place", "-q", "--profile"])
+        .arg(&profile)
+        .arg(&f)
+        .assert()
+        .success();
     let text = std::fs::read_to_string(&f).unwrap();
     assert!(text.contains("; shaped by hfbf-gcode"), "{text}");
     assert!(text.ends_with("M400\n"));
     let bad = "G21\nG1 X10 Y5 F3000\nG1 X1.2.3\n";
     std::fs::write(&f, bad).unwrap();
     bin()
-        .args(["--in-place", "-q"])
+        .args(["--in-place", "-q", "--profile"])
+        .arg(&profile)
         .arg(&f)
         .assert()
         .code(1)
@@ -332,17 +349,21 @@ fn klipper_macros_and_exclude_object_lines_keep_their_order() {
 #[test]
 fn a_command_that_leaves_the_path_is_never_written() {
     // With a deviation limit no compensation can meet, the hybrid run is refused and the
-    // file is shaped with standard FBF instead, saying so.
+    // file is shaped with standard FBF instead, saying so. On the paper's printer, whose
+    // cable term needs millimetres of compensation over a part.
     let dir = tempfile::tempdir().unwrap();
     let input = Path::new(env!("CARGO_MANIFEST_DIR")).join("gcode-samples/vase-spiral.gcode");
     let out = dir.path().join("v.gcode");
     let report = dir.path().join("v.json");
+    let paper = bundled("paper-3d-printer");
     bin()
         .arg(&input)
         .arg("-o")
         .arg(&out)
         .arg("--report")
         .arg(&report)
+        .arg("--profile")
+        .arg(&paper)
         .args(["--max-deviation", "0.5"])
         .assert()
         .success()
@@ -358,6 +379,8 @@ fn a_command_that_leaves_the_path_is_never_written() {
         .arg(&input)
         .arg("-o")
         .arg(&out)
+        .arg("--profile")
+        .arg(&paper)
         .args(["--controller", "fbs", "--max-deviation", "0.0001", "-q"])
         .assert()
         .code(1)

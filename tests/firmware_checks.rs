@@ -30,7 +30,8 @@ fn profile_name(file: &str) -> &'static str {
     } else if file.contains("prusaslicer") {
         "prusa-mk3s"
     } else {
-        "paper-3d-printer"
+        // A printer with no bundled profile: the embedded default.
+        "generic-printer"
     }
 }
 

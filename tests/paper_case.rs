@@ -13,7 +13,7 @@ use hfbf_gcode::profile::Profile;
 const TS: f64 = 0.001;
 
 fn run(case: PaperCase, controller: Controller) -> (Vec<f64>, AxisRun) {
-    let p = Profile::default_profile();
+    let p = Profile::paper_profile();
     let r = reference(case, CaseOptions::default());
     let run = run_axis(
         &r,
@@ -104,7 +104,7 @@ fn spiral_is_reproduced_and_beaten() {
 #[test]
 fn without_effects_standard_fbf_leaves_only_the_basis_approximation_error() {
     // A shortened staircase (0 → 10 → 20 mm) keeps the dense best-fit computation quick.
-    let p = Profile::default_profile();
+    let p = Profile::paper_profile();
     let mut linear = p.axes.x.clone();
     linear.effects.clear();
     let r = staircase(&[0.0, 10.0, 20.0], CaseOptions::default());

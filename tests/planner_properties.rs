@@ -256,8 +256,11 @@ fn a_very_long_chain_of_tiny_moves_is_released_within_limits() {
     let rec = record(g.as_bytes(), &profile, false).unwrap();
     assert_eq!(rec.moves.len(), 20_001);
     let [v, a, j] = rec.fd_peaks[0];
+    let l = profile.axes.x.limits;
     assert!(
-        v <= 80.0 && a <= 8000.0 * (1.0 + 1e-9) && j <= 1e6 * (1.0 + 1e-6),
+        v <= l.velocity_mm_s
+            && a <= l.acceleration_mm_s2 * (1.0 + 1e-9)
+            && j <= l.jerk_mm_s3 * (1.0 + 1e-6),
         "{v} {a} {j}"
     );
     assert!(rec

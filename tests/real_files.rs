@@ -44,6 +44,11 @@ fn every_file_plans_within_limits_with_the_default_profile() {
     every_file_plans_within_limits(&Profile::default_profile());
 }
 
+#[test]
+fn every_file_plans_within_limits_with_the_paper_profile() {
+    every_file_plans_within_limits(&Profile::paper_profile());
+}
+
 // Every file with every profile, so without the profiles' travel ranges: most files were
 // sliced for another printer (the ranges are tested in firmware_checks.rs).
 #[test]

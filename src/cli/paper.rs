@@ -112,7 +112,8 @@ pub fn run(args: PaperArgs) -> anyhow::Result<()> {
         anyhow::bail!("--lambda must be positive and --degree between 1 and 9");
     }
     let case = PaperCase::from_name(&args.case).expect("clap checked the name");
-    let profile = Profile::default_profile();
+    // The paper's own printer (Section IV), whatever the default profile is.
+    let profile = Profile::paper_profile();
     let opts = CaseOptions {
         dwell_s: args.dwell_s,
         lead_s: args.lead_s,

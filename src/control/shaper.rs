@@ -715,7 +715,7 @@ mod tests {
 
     #[test]
     fn for_axis_tunes_to_the_axis_mode() {
-        let model = Profile::default_profile().axes.x.model;
+        let model = Profile::paper_profile().axes.x.model;
         for kind in ShaperKind::ALL {
             let s = InputShaper::for_axis(kind, &model).unwrap();
             let direct =

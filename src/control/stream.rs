@@ -621,7 +621,7 @@ mod tests {
     use crate::control::track::run_axis;
 
     fn stream(controller: Controller, r: &[f64]) -> (Vec<[f64; 2]>, Vec<[f64; 2]>) {
-        let p = Profile::default_profile();
+        let p = Profile::paper_profile();
         let mut s = StreamShaper::new(controller, &p, &p, SimOptions::default(), 1e-5).unwrap();
         let mut out = Vec::new();
         for &x in r {
@@ -634,7 +634,7 @@ mod tests {
 
     #[test]
     fn streams_equal_the_whole_reference_runs() {
-        let p = Profile::default_profile();
+        let p = Profile::paper_profile();
         let r = reference(PaperCase::Staircase, CaseOptions::default());
         for name in ["none", "zv", "ei", "fbs", "hybrid"] {
             let c = Controller::from_name(name).unwrap();

@@ -32,7 +32,7 @@
 //! use hfbf_gcode::model::{DiscreteAxis, SimOptions, VirtualAxis};
 //! use hfbf_gcode::profile::Profile;
 //!
-//! let profile = Profile::default_profile();
+//! let profile = Profile::paper_profile();
 //! let ts = profile.sample_time_s;
 //! // A 1 mm move in 20 ms, then 1.5 s of rest.
 //! let u: Vec<f64> = (0..1500).map(|k| (k as f64 / 20.0).min(1.0)).collect();

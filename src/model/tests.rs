@@ -10,7 +10,7 @@ use crate::profile::{Axes, AxisModel, Effect, MotionAxis, Profile};
 const TS: f64 = 1e-3;
 
 fn paper() -> Profile {
-    Profile::default_profile()
+    Profile::paper_profile()
 }
 
 fn axis_with(model: AxisModel, effects: Vec<Effect>) -> MotionAxis {

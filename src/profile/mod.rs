@@ -9,9 +9,13 @@
 //! in [`Profile::raw`] so a profile written back loses nothing.
 //!
 //! ```
-//! let profile = hfbf_gcode::profile::Profile::default_profile();
-//! assert_eq!(profile.name, "paper-3d-printer");
-//! assert_eq!(profile.axes.x.model.mass_kg, 1.0);
+//! use hfbf_gcode::profile::Profile;
+//! // The embedded default: a plausible, uncalibrated mid-range printer.
+//! let profile = Profile::default_profile();
+//! assert_eq!(profile.name, "generic-printer");
+//! assert!((profile.axes.x.model.natural_frequency_hz() - 50.0).abs() < 0.01);
+//! // The paper's printer (Section IV), for the case study and demos.
+//! assert_eq!(Profile::paper_profile().axes.x.model.mass_kg, 1.0);
 //! ```
 //!
 //! Not here: what the limits mean for a move (see `plan`), how effects are simulated
@@ -26,8 +30,15 @@ use std::path::{Path, PathBuf};
 
 use json::{Node, PathError};
 
-/// The profile embedded in the binary: the paper's printer (Section IV).
-pub const DEFAULT_PROFILE_JSON: &str = include_str!("../../machine-profiles/paper-3d-printer.json");
+/// The default profile embedded in the binary: a plausible mid-range printer with effects
+/// sized over a whole bed (`machine-profiles/generic-printer.json`; docs/PROFILES.md). Not
+/// a calibration of any printer: the main job refuses `--in-place` without `--profile`.
+pub const DEFAULT_PROFILE_JSON: &str = include_str!("../../machine-profiles/generic-printer.json");
+
+/// The paper's printer (Section IV), embedded too: its plant for the case study (`paper`),
+/// the tests and benchmarks that reproduce it, and demos. Its nonlinear terms are sized for
+/// a few-millimetre case study, not for a printer's bed.
+pub const PAPER_PROFILE_JSON: &str = include_str!("../../machine-profiles/paper-3d-printer.json");
 
 /// Index of an axis in `[x, y, z, e]` arrays.
 pub const X: usize = 0;
@@ -352,13 +363,23 @@ const DEFAULT_E_LIMITS: AxisLimits = AxisLimits {
 const DEFAULT_SQUARE_CORNER_VELOCITY_MM_S: f64 = 5.0;
 
 impl Profile {
-    /// The embedded default profile (the paper's printer).
+    /// The embedded default profile: a plausible, uncalibrated printer
+    /// ([`DEFAULT_PROFILE_JSON`]).
     pub fn default_profile() -> Profile {
         Profile::from_json_str(
             DEFAULT_PROFILE_JSON,
-            Path::new("<embedded paper-3d-printer.json>"),
+            Path::new("<embedded generic-printer.json>"),
         )
         .expect("the embedded default profile is valid")
+    }
+
+    /// The paper's printer (Section IV), embedded ([`PAPER_PROFILE_JSON`]).
+    pub fn paper_profile() -> Profile {
+        Profile::from_json_str(
+            PAPER_PROFILE_JSON,
+            Path::new("<embedded paper-3d-printer.json>"),
+        )
+        .expect("the embedded paper profile is valid")
     }
 
     /// Reads and validates a profile file.
@@ -722,8 +743,56 @@ mod tests {
     }
 
     #[test]
-    fn default_profile_is_the_papers_printer() {
+    fn default_profile_is_a_plausible_uncalibrated_printer() {
         let p = Profile::default_profile();
+        assert_eq!(p.name, "generic-printer");
+        assert_eq!(p.sample_time_s, 0.001);
+        // Ringing inside the 35-60 Hz accelerometers usually find, damping 5-10 %.
+        let (x, y) = (&p.axes.x, &p.axes.y);
+        assert!((x.model.natural_frequency_hz() - 50.0).abs() < 0.01);
+        assert!((y.model.natural_frequency_hz() - 40.0).abs() < 0.01);
+        for axis in [x, y] {
+            let zeta = axis.model.damping_ratio();
+            assert!((zeta - 0.07).abs() < 1e-3, "{zeta}");
+            // A mid-range printer's limits, planned with S-curves, and no travel range:
+            // no file is refused for its extent.
+            assert_eq!(axis.limits.velocity_mm_s, 250.0);
+            assert_eq!(axis.limits.acceleration_mm_s2, 3000.0);
+            assert_eq!(axis.limits.jerk_mm_s3, 1e6);
+            assert!(!axis.limits.has_travel_range());
+            // Every effect over the whole travel (300 mm, 250 mm/s) is a few tenths of a
+            // newton at most, so the static deflection it causes is micrometres.
+            let k = axis.model.stiffness_kg_s2;
+            let mut static_mn = 0.0;
+            for e in &axis.effects {
+                let f_mn = match *e {
+                    Effect::CoulombFriction { force } => {
+                        static_mn += force;
+                        force
+                    }
+                    Effect::QuadraticDrag { coefficient } => coefficient * 250.0 * 250.0,
+                    Effect::CableStiffness { coefficient } => {
+                        static_mn += coefficient * 300.0 * 300.0;
+                        coefficient * 300.0 * 300.0
+                    }
+                    ref other => panic!("unexpected effect {other:?}"),
+                };
+                assert!((100.0..=400.0).contains(&f_mn), "{e:?}: {f_mn} mN");
+            }
+            // Static deflection (friction plus the cable at 300 mm): mN / (kg/s²) = mm.
+            let deflection_um = 1e3 * static_mn / k;
+            assert!((2.0..=15.0).contains(&deflection_um), "{deflection_um} µm");
+        }
+        assert_eq!(x.effects.len(), 3);
+        assert_eq!(y.effects.len(), 3);
+        assert_eq!(p.planner.motion_law, MotionLaw::SCurve);
+        assert!(!p.axes.z.has_travel_range());
+    }
+
+    #[test]
+    fn paper_profile_is_the_papers_printer() {
+        let p = Profile::paper_profile();
+        assert_eq!(p.name, "paper-3d-printer");
         for axis in [&p.axes.x, &p.axes.y] {
             assert_eq!(axis.model.mass_kg, 1.0);
             assert_eq!(axis.model.damping_kg_s, 15.7);

@@ -484,8 +484,10 @@ mod tests {
         let r = check(&p, "G1 E51 F600\n");
         assert_eq!(r.refused, 1);
         assert_eq!(r.violations[0].rule, Rule::ExtrudeOnlyDistance);
-        // The default profile's extruder limit is 60 mm/s.
+        // The default profile's extruder limit is 80 mm/s.
         let r = check(&p, "G1 E-1 F4800\n");
+        assert!(r.passed(), "{r:?}");
+        let r = check(&p, "G1 E-1 F6000\n");
         assert_eq!(r.stretched, 1);
         assert_eq!(r.violations[0].rule, Rule::ExtrudeOnlyVelocity);
         assert_eq!(r.violations[0].column, 8);
@@ -511,16 +513,16 @@ mod tests {
 
     #[test]
     fn marlin_axis_feedrates_come_from_m203() {
-        let p = Profile::default_profile(); // Marlin, 80 mm/s per axis
-        let r = check(&p, "G1 X10 F4800\n");
+        let p = Profile::default_profile(); // Marlin, 250 mm/s per axis
+        let r = check(&p, "G1 X10 F15000\n");
         assert!(r.passed(), "{r:?}");
-        let r = check(&p, "G1 X20 F6000\n");
+        let r = check(&p, "G1 X20 F18000\n");
         assert_eq!(r.by_rule["axis_feedrate"].count, 1);
         // The file may raise it, as Marlin allows.
-        let r = check(&p, "M203 X200\nG1 X20 F6000\n");
+        let r = check(&p, "M203 X400\nG1 X20 F18000\n");
         assert!(r.passed(), "{r:?}");
-        // A diagonal at 100 mm/s runs each axis at 70.7 mm/s.
-        let r = check(&p, "G1 X10 Y10 F6000\n");
+        // A diagonal at 300 mm/s runs each axis at 212 mm/s.
+        let r = check(&p, "G1 X10 Y10 F18000\n");
         assert!(r.passed(), "{r:?}");
     }
 
