@@ -201,6 +201,44 @@ fn in_place_replaces_the_file_and_bad_input_leaves_it_untouched() {
 }
 
 #[test]
+fn in_place_without_a_profile_is_refused_and_points_to_calibration() {
+    // Slicer post-processing shapes a real print: the embedded default is no calibration
+    // of the printer, so it is not used for one.
+    let dir = tempfile::tempdir().unwrap();
+    let f = dir.path().join("part.gcode");
+    let text = "G21\nG90\nG1 X10 Y5 F3000\nG1 X20 Y5\nM400\n";
+    std::fs::write(&f, text).unwrap();
+    for quiet in [false, true] {
+        let mut cmd = bin();
+        cmd.arg("--in-place").arg(&f);
+        if quiet {
+            cmd.arg("-q");
+        }
+        cmd.assert().code(1).stderr(
+            predicate::str::contains("error: --in-place without --profile")
+                .and(predicate::str::contains("not a calibration of this one"))
+                .and(predicate::str::contains("hfbf-gcode calibrate gen"))
+                .and(predicate::str::contains("calibrate fit"))
+                .and(predicate::str::contains("docs/CALIBRATION.md"))
+                .and(predicate::str::contains(
+                    "--profile with the bundled profile",
+                ))
+                .and(predicate::str::contains("the input was not changed")),
+        );
+        assert_eq!(std::fs::read_to_string(&f).unwrap(), text);
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+    // -o with the default is a preview, not a print: allowed.
+    bin()
+        .arg(&f)
+        .arg("-o")
+        .arg(dir.path().join("preview.gcode"))
+        .arg("-q")
+        .assert()
+        .success();
+}
+
+#[test]
 fn usage_errors() {
     bin()
         .arg(cube())

@@ -25,7 +25,8 @@ use crate::verify::{self, Severity};
 /// Options shared by every shaping command.
 #[derive(Debug, Args, Clone)]
 pub struct ShapeSettings {
-    /// Machine profile [default: the embedded paper-3d-printer].
+    /// Machine profile [default: the embedded generic-printer, a plausible uncalibrated
+    /// printer; required with --in-place].
     #[arg(long, value_name = "P.json")]
     pub profile: Option<PathBuf>,
     /// Profile whose effects are the virtual printer the hybrid controller learns from and
@@ -75,6 +76,7 @@ pub struct MainArgs {
     #[arg(short, long, value_name = "SHAPED.gcode", conflicts_with = "in_place")]
     pub output: Option<PathBuf>,
     /// Replace INPUT with the shaped file (atomically), as slicer post-processing expects.
+    /// Needs --profile: the embedded default is not a calibration of your printer.
     #[arg(long)]
     pub in_place: bool,
     /// Write the simulated error report as JSON.
@@ -714,6 +716,12 @@ fn summary_line(path: &Path, s: &ShapeStats, r: Option<&ShapeReport>) -> String 
     t
 }
 
+/// Why `--in-place` needs `--profile`.
+const UNCALIBRATED_IN_PLACE: &str = "--in-place without --profile: the embedded default profile (generic-printer) is a plausible printer, not a calibration of this one, and shaping for modes the printer does not have can make the print worse
+  calibrate it: hfbf-gcode calibrate gen --profile BASE.json -o CALIB.gcode, print that while logging an accelerometer, then hfbf-gcode calibrate fit --recording R.csv --profile BASE.json -o FITTED.json (docs/CALIBRATION.md), and post-process with --in-place --profile FITTED.json
+  or pass --profile with the bundled profile of your printer (machine-profiles/prusa-mk3s.json, creality-k1-max.json; generic-printer.json to accept the default knowingly)
+  the input was not changed";
+
 /// The main job.
 pub fn run_main(args: MainArgs) -> anyhow::Result<()> {
     let Some(input) = args.input.clone() else {
@@ -727,6 +735,10 @@ pub fn run_main(args: MainArgs) -> anyhow::Result<()> {
         (None, true) => input.clone(),
         _ => anyhow::bail!("give -o SHAPED.gcode, or --in-place to replace the input"),
     };
+    if args.in_place && args.settings.profile.is_none() {
+        // In place is slicer post-processing: the file goes to a real printer.
+        anyhow::bail!("{UNCALIBRATED_IN_PLACE}");
+    }
     if !input.is_file() {
         // Named before anything is created.
         open_input(&input)?;
