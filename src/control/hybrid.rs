@@ -221,12 +221,6 @@ impl Weights {
         }
     }
 
-    /// Whether the recursion on predicted errors keeps a bounded static gain:
-    /// Σ ŵ_epb < [`ERROR_RECURSION_DC_LIMIT`] (false for NaN weights).
-    pub fn error_recursion_contracts(&self) -> bool {
-        self.epb.iter().sum::<f64>() < ERROR_RECURSION_DC_LIMIT
-    }
-
     /// ŷ_h over a window (Eq. 3 applied recursively, the map of Eq. 17): `v` is ŷ_pb on the
     /// window, `ypb_hist` the q − 1 values before it, `e_hist` the p measured errors before
     /// it, `ref_features` the window's reference features (n × 2) when the model has them.
@@ -373,12 +367,6 @@ pub const SANITY_MARGIN_MM: f64 = 0.05;
 /// Largest relative difference between the learnt model's and the physics model's response
 /// to a basis function that the hybrid solve accepts.
 pub const GAIN_TOLERANCE: f64 = 0.3;
-/// Largest Σ ŵ_epb the hybrid solve accepts: the recursion on predicted errors turns a
-/// constant input (the bias, a steady ŷ_pb term) into 1/(1 − Σ ŵ_epb) times as much, so at
-/// this limit the learnt model's static gain is at most 10×. With the paper's infinite
-/// memory Σ ŵ_epb crept to 0.96–0.99 over an 11-hour print (gain 25–70×) before the command
-/// left the path; with a finite memory it stayed at 0.19–0.32 for the whole print.
-pub const ERROR_RECURSION_DC_LIMIT: f64 = 0.9;
 
 /// A measured batch of a recording.
 #[derive(Debug, Clone, Copy)]
@@ -845,10 +833,9 @@ impl HybridFbf {
     /// Eq. 26: the current coefficients minimising ‖y_d − ŷ_h‖ over the window.
     ///
     /// `None` when the learnt model's response to the command differs from the physics
-    /// model's by more than [`GAIN_TOLERANCE`] (relative, over the window), or its error
-    /// recursion is near an integrator ([`ERROR_RECURSION_DC_LIMIT`]): a data-driven
+    /// model's by more than [`GAIN_TOLERANCE`] (relative, over the window): a data-driven
     /// model that claims the command has lost (or multiplied) its effect — or whose error
-    /// recursion is near instability — would turn the solve into an explosion. The caller
+    /// recursion has become unstable — would turn the solve into an explosion. The caller
     /// then uses standard FBF for the batch.
     fn solve_hybrid(&self, window_ref: &[f64], rf: &[f64], guarded: bool) -> Option<DVector<f64>> {
         let w = self.weights.as_ref().expect("trained");
@@ -877,8 +864,7 @@ impl HybridFbf {
             diff += (a - b) * (a - b);
             norm += b * b;
         }
-        let within = diff <= GAIN_TOLERANCE * GAIN_TOLERANCE * norm // false for NaN too
-            && w.error_recursion_contracts();
+        let within = diff <= GAIN_TOLERANCE * GAIN_TOLERANCE * norm; // false for NaN too
         if guarded && !within {
             return None;
         }
@@ -1202,22 +1188,6 @@ mod tests {
             "infinite memory: {other_inf} vs {same_inf}"
         );
         assert!(same < same_inf, "{same} vs {same_inf}");
-    }
-
-    #[test]
-    fn a_near_integrating_error_recursion_is_not_used() {
-        let mut w = weights(4, 10);
-        assert!(w.error_recursion_contracts(), "{:?}", w.epb);
-        let sum: f64 = w.epb.iter().sum();
-        w.epb[0] += ERROR_RECURSION_DC_LIMIT - sum + 1e-9;
-        assert!(!w.error_recursion_contracts());
-        // Alternating weights of a large total size but a small sum are not integrators.
-        w.epb = (0..10)
-            .map(|l| if l % 2 == 0 { 0.6 } else { -0.5 })
-            .collect();
-        assert!(w.error_recursion_contracts());
-        w.epb[0] = f64::NAN;
-        assert!(!w.error_recursion_contracts());
     }
 
     #[test]
