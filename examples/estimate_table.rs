@@ -1,7 +1,7 @@
 //! Prints the README table: planned print time per bundled profile vs the slicer's own
 //! estimate, for every real file in tests/data/gcode. Each profile plans with its own
 //! motion law (`planner.motion_law`: the K1 Max and MK3S profiles use their firmware's,
-//! the paper printer jerk-limited S-curves); the last column is the K1 Max planned with
+//! the embedded default and the paper printer jerk-limited S-curves); the last column is the K1 Max planned with
 //! S-curves instead, what the reference costs a Klipper user. Travel ranges are left out:
 //! the files are planned on printers they were not sliced for.
 //!
@@ -33,19 +33,23 @@ fn main() {
         }
         p
     };
-    let columns: Vec<(String, Profile, Law)> =
-        ["paper-3d-printer", "prusa-mk3s", "creality-k1-max"]
-            .iter()
-            .map(|n| {
-                let p = load(n);
-                (n.to_string(), p.clone(), Law::of_profile(&p))
-            })
-            .chain(std::iter::once((
-                "creality-k1-max, S-curve".to_string(),
-                load("creality-k1-max"),
-                Law::SCurve,
-            )))
-            .collect();
+    let columns: Vec<(String, Profile, Law)> = [
+        "generic-printer",
+        "paper-3d-printer",
+        "prusa-mk3s",
+        "creality-k1-max",
+    ]
+    .iter()
+    .map(|n| {
+        let p = load(n);
+        (n.to_string(), p.clone(), Law::of_profile(&p))
+    })
+    .chain(std::iter::once((
+        "creality-k1-max, S-curve".to_string(),
+        load("creality-k1-max"),
+        Law::SCurve,
+    )))
+    .collect();
     let mut files: Vec<_> = std::fs::read_dir(root.join("tests/data/gcode"))
         .unwrap()
         .map(|e| e.unwrap().path())

@@ -15,7 +15,7 @@ use crate::report::TrajectoryCsv;
 pub struct PlanArgs {
     /// G-code file to plan.
     input: PathBuf,
-    /// Machine profile (JSON, CONTRACTS §2) [default: the embedded paper-3d-printer].
+    /// Machine profile (JSON, CONTRACTS §2) [default: the embedded generic-printer].
     #[arg(long, value_name = "P.json")]
     profile: Option<PathBuf>,
     /// Write the sampled trajectory (t_s,x_mm,y_mm,z_mm,e_mm,line; one row per Ts; `-` for stdout).

@@ -32,7 +32,7 @@ pub struct SimulateArgs {
     /// Where to write the recording.
     #[arg(long, value_name = "R.csv")]
     out: PathBuf,
-    /// Profile the motion is planned with [default: the embedded one].
+    /// Profile the motion is planned with [default: the embedded generic-printer].
     #[arg(long, value_name = "P.json")]
     profile: Option<PathBuf>,
     /// Profile whose effects are the simulated truth [default: the --profile].

@@ -20,7 +20,8 @@ pub struct TrackArgs {
     /// Reference trajectory CSV (t_s plus x_mm and/or y_mm, uniform Ts, rest at both ends).
     #[arg(long, value_name = "REF.csv")]
     reference: PathBuf,
-    /// Profile whose linear models the controller uses [default: the embedded one].
+    /// Profile whose linear models the controller uses [default: the embedded
+    /// generic-printer].
     #[arg(long, value_name = "P.json")]
     profile: Option<PathBuf>,
     /// Profile whose effects define the simulated truth [default: the --profile].

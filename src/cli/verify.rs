@@ -18,7 +18,7 @@ pub struct VerifyArgs {
     input: PathBuf,
     /// Machine profile: nozzle, filament and extruder limits (`extruder`), travel range
     /// (`limits.position_min_mm`/`position_max_mm`), feed limits, firmware flavor
-    /// [default: the embedded paper-3d-printer].
+    /// [default: the embedded generic-printer].
     #[arg(long, value_name = "P.json")]
     profile: Option<PathBuf>,
     /// The file INPUT was shaped from: a line the firmware would slow down (not refuse)
