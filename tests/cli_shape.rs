@@ -435,7 +435,11 @@ fn homing_moves_are_not_counted_as_tracking_error() {
     let f = dir.path().join("home.gcode");
     let mut g = String::from("G21\nG90\nM83\nG28\nG1 Z0.2 F600\nG1 X20 Y20 F6000\n");
     for k in 0..30 {
-        g.push_str(&format!("G1 X{} Y{} E0.5 F3000\n", 20 + 60 * (k % 2), 20 + 2 * k));
+        g.push_str(&format!(
+            "G1 X{} Y{} E0.5 F3000\n",
+            20 + 60 * (k % 2),
+            20 + 2 * k
+        ));
     }
     g.push_str("G28 X0\nG1 Z10 F600\n");
     std::fs::write(&f, g).unwrap();

@@ -618,7 +618,14 @@ fn original_run<R: BufRead>(
     let mut batch = Vec::new();
     let law = Law::of_profile(profile);
     let planned = plan_stream(input, profile, law, |item, samples, ann| {
-        annotate(samples, is_homing(item), ann, &mut cur, &mut last_e, &mut batch);
+        annotate(
+            samples,
+            is_homing(item),
+            ann,
+            &mut cur,
+            &mut last_e,
+            &mut batch,
+        );
         for r in &batch {
             let y = if started {
                 printer.step(r.xy)
