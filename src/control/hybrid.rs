@@ -1112,7 +1112,7 @@ mod tests {
     fn weights_after_a_change(memory_s: f64, early_cable: f64) -> f64 {
         use crate::model::{SimOptions, VirtualAxis};
         use crate::profile::{Effect, Profile};
-        let p = Profile::default_profile();
+        let p = Profile::paper_profile();
         let ts = p.sample_time_s;
         let mut early = p.axes.x.clone();
         for e in &mut early.effects {

@@ -868,7 +868,7 @@ mod tests {
 
     /// The first `seconds` of a bundled print's planned x/y motion (paper printer).
     fn print_path(file: &str, seconds: f64) -> Vec<[f64; 2]> {
-        let p = Profile::default_profile();
+        let p = Profile::paper_profile();
         let path = format!("{}/gcode-samples/{file}", env!("CARGO_MANIFEST_DIR"));
         let gcode = std::fs::read(path).unwrap();
         let mut r = Vec::new();
@@ -888,7 +888,7 @@ mod tests {
         // tails, including chunks that end inside a block and travel-range cuts.
         let r = print_path("benchy-layers.gcode", 12.0);
         assert!(r.len() > 10_000);
-        let mut p = Profile::default_profile();
+        let mut p = Profile::paper_profile();
         let (lo, hi) = r.iter().fold((f64::MAX, f64::MIN), |(lo, hi), v| {
             (lo.min(v[0]), hi.max(v[0]))
         });
