@@ -13,7 +13,7 @@
 //! (paper Eq. 27–28), on exactly the command stream that is emitted, tails included.
 
 use std::collections::VecDeque;
-use std::sync::Arc;
+use std::sync::{mpsc, Arc};
 
 use super::fbs::{FbfBasis, StandardFbf};
 use super::hybrid::{HybridFbf, Measured};
@@ -57,6 +57,202 @@ fn both(parallel: bool, a: impl FnOnce() + Send, b: impl FnOnce() + Send) {
     } else {
         a();
         b();
+    }
+}
+
+/// How the hybrid loop runs its axes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum AxisMode {
+    /// One printer for both axes, stepped batch by batch (printers whose x and y are
+    /// coupled; the reference the other modes are tested against).
+    Lockstep,
+    /// Whole blocks of [`PARALLEL_BLOCK_SAMPLES`], both axes at once on two threads while
+    /// the caller waits.
+    Blocks,
+    /// Whole blocks on two worker threads of the stream's own while the caller goes on
+    /// planning and writing: a block's commands are collected when the next block is
+    /// handed over (or the chunk ends), one block later than [`AxisMode::Blocks`] gives
+    /// them. Same commands, bit for bit.
+    Pipelined,
+}
+
+impl AxisMode {
+    /// Pipelined when the calling thread has cores to share with two workers; blocks on
+    /// the caller's thread pool inside a parallel job (files shaped in parallel already
+    /// fill the cores) or with one thread (`RAYON_NUM_THREADS=1`).
+    fn for_this_thread() -> AxisMode {
+        if rayon::current_thread_index().is_none() && rayon::current_num_threads() > 1 {
+            AxisMode::Pipelined
+        } else {
+            AxisMode::Blocks
+        }
+    }
+}
+
+/// Blocks the pipeline may have queued before the caller waits for the oldest: the workers
+/// never wait for each other, nor for the caller while it plans and writes, and commands
+/// come out at most this many blocks later than [`AxisMode::Blocks`] gives them.
+pub const PIPELINE_DEPTH: usize = 4;
+
+/// One block of one axis for a worker: the axis loop goes along when the worker does not
+/// hold it; `give_back` asks for it back after the block.
+struct AxisJob {
+    axis: Option<AxisLoop>,
+    refs: Vec<f64>,
+    batches: usize,
+    window: usize,
+    batch: usize,
+    give_back: bool,
+}
+
+/// A finished block: its commands, and the axis loop when it was asked back.
+struct AxisDone {
+    cmd: Vec<f64>,
+    axis: Option<AxisLoop>,
+}
+
+/// A thread that runs one axis' blocks in the order they come, holding the axis loop
+/// between them.
+struct AxisWorker {
+    jobs: Option<mpsc::Sender<AxisJob>>,
+    done: mpsc::Receiver<AxisDone>,
+    thread: Option<std::thread::JoinHandle<()>>,
+    /// A finished block received before the other axis' one.
+    staged: Option<AxisDone>,
+}
+
+impl AxisWorker {
+    fn spawn(name: &str) -> std::io::Result<AxisWorker> {
+        let (jobs, inbox) = mpsc::channel::<AxisJob>();
+        let (finished, done) = mpsc::channel();
+        let thread = std::thread::Builder::new()
+            .name(format!("hfbf-axis-{name}"))
+            .spawn(move || {
+                let mut held: Option<AxisLoop> = None;
+                for job in inbox {
+                    if job.axis.is_some() {
+                        held = job.axis;
+                    }
+                    let mut cmd = Vec::with_capacity(job.batches * job.batch);
+                    if job.batches > 0 {
+                        let axis = held.as_mut().expect("the axis loop came with a job");
+                        axis.run(&job.refs, job.batches, job.window, job.batch, &mut cmd);
+                    }
+                    let axis = if job.give_back { held.take() } else { None };
+                    if finished.send(AxisDone { cmd, axis }).is_err() {
+                        break;
+                    }
+                }
+            })?;
+        Ok(AxisWorker {
+            jobs: Some(jobs),
+            done,
+            thread: Some(thread),
+            staged: None,
+        })
+    }
+
+    fn send(&mut self, job: AxisJob) {
+        let jobs = self.jobs.as_ref().expect("worker running");
+        if jobs.send(job).is_err() {
+            self.rethrow();
+        }
+    }
+
+    /// Stages the next finished block, waiting for it when `wait`; whether one is staged.
+    fn stage(&mut self, wait: bool) -> bool {
+        if self.staged.is_none() {
+            self.staged = if wait {
+                match self.done.recv() {
+                    Ok(d) => Some(d),
+                    Err(_) => self.rethrow(),
+                }
+            } else {
+                match self.done.try_recv() {
+                    Ok(d) => Some(d),
+                    Err(mpsc::TryRecvError::Empty) => None,
+                    Err(mpsc::TryRecvError::Disconnected) => self.rethrow(),
+                }
+            };
+        }
+        self.staged.is_some()
+    }
+
+    /// The worker has stopped, which only a panic in it does: raise it here.
+    fn rethrow(&mut self) -> ! {
+        match self.thread.take().map(std::thread::JoinHandle::join) {
+            Some(Err(payload)) => std::panic::resume_unwind(payload),
+            _ => panic!("an axis worker stopped"),
+        }
+    }
+}
+
+impl Drop for AxisWorker {
+    fn drop(&mut self) {
+        self.jobs = None; // ends the worker's loop
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// The two workers of a pipelined hybrid loop and the blocks queued with them.
+struct Pipeline {
+    workers: [AxisWorker; 2],
+    /// Blocks sent and not yet received (the same for both axes).
+    outstanding: usize,
+}
+
+impl Pipeline {
+    fn start() -> std::io::Result<Pipeline> {
+        Ok(Pipeline {
+            workers: [AxisWorker::spawn("x")?, AxisWorker::spawn("y")?],
+            outstanding: 0,
+        })
+    }
+
+    /// Queues a block of `batches` batches over `refs` (per axis), with the axis loops
+    /// when the workers do not hold them.
+    fn send(
+        &mut self,
+        axes: Option<[AxisLoop; 2]>,
+        refs: [Vec<f64>; 2],
+        (batches, window, batch): (usize, usize, usize),
+        give_back: bool,
+    ) {
+        let mut axes = axes.map(|[x, y]| [Some(x), Some(y)]).unwrap_or_default();
+        for ((w, refs), axis) in self.workers.iter_mut().zip(refs).zip(&mut axes) {
+            w.send(AxisJob {
+                axis: axis.take(),
+                refs,
+                batches,
+                window,
+                batch,
+                give_back,
+            });
+        }
+        self.outstanding += 1;
+    }
+
+    /// Moves the commands of finished blocks to `ready`, in order, waiting until at most
+    /// `keep` blocks are outstanding; returns the axis loops if they came back.
+    fn receive(&mut self, keep: usize, ready: &mut Vec<[f64; 2]>) -> Option<[AxisLoop; 2]> {
+        let mut back = None;
+        while self.outstanding > 0 {
+            let wait = self.outstanding > keep;
+            let [wx, wy] = &mut self.workers;
+            // Both staged (evaluated in full: each axis stages what it has).
+            if !(wx.stage(wait) & wy.stage(wait)) {
+                break;
+            }
+            let (dx, dy) = (wx.staged.take().unwrap(), wy.staged.take().unwrap());
+            ready.extend(dx.cmd.iter().zip(&dy.cmd).map(|(&x, &y)| [x, y]));
+            if let (Some(x), Some(y)) = (dx.axis, dy.axis) {
+                back = Some([x, y]);
+            }
+            self.outstanding -= 1;
+        }
+        back
     }
 }
 
@@ -110,7 +306,14 @@ enum Kind {
         batch: usize,
     },
     Hybrid {
-        axes: Box<[AxisLoop; 2]>,
+        /// The axis loops; `None` while the pipeline's workers hold them.
+        axes: Option<Box<[AxisLoop; 2]>>,
+        /// How the axes run (lockstep exactly when `coupled` is set).
+        mode: AxisMode,
+        /// The pipeline's threads, started with its first block.
+        pipeline: Option<Box<Pipeline>>,
+        /// Commands collected from the workers, not yet handed out.
+        ready: Vec<[f64; 2]>,
         /// The printer the controller learns from when its x and y are coupled (both axes
         /// step together, batch by batch); independent axes carry their own.
         coupled: Option<Box<VirtualPrinter>>,
@@ -237,19 +440,25 @@ impl StreamShaper {
         sim: SimOptions,
         settle_mm: f64,
     ) -> Result<StreamShaper, TrackError> {
-        Self::build(controller, model, plant, sim, settle_mm, true)
+        Self::build(
+            controller,
+            model,
+            plant,
+            sim,
+            settle_mm,
+            AxisMode::for_this_thread(),
+        )
     }
 
-    /// [`StreamShaper::new`]; with `split_axes = false` the hybrid loop steps an
-    /// uncoupled printer batch by batch for both axes too (the reference the parallel
-    /// blocks are tested against).
+    /// [`StreamShaper::new`] with the hybrid loop's axes run as `mode` says (a printer
+    /// with coupled axes always runs in lockstep).
     fn build(
         controller: Controller,
         model: &Profile,
         plant: &Profile,
         sim: SimOptions,
         settle_mm: f64,
-        split_axes: bool,
+        mode: AxisMode,
     ) -> Result<StreamShaper, TrackError> {
         let ts_s = model.sample_time_s;
         let axes = [&model.axes.x.model, &model.axes.y.model];
@@ -305,7 +514,12 @@ impl StreamShaper {
             Controller::Hybrid(cfg, hcfg) => {
                 let lim = [&model.axes.x.limits, &model.axes.y.limits];
                 let printer = VirtualPrinter::from_profile(plant, sim)?;
-                let (coupled, plants) = if printer.is_coupled() || !split_axes {
+                let mode = if printer.is_coupled() {
+                    AxisMode::Lockstep
+                } else {
+                    mode
+                };
+                let (coupled, plants) = if mode == AxisMode::Lockstep {
                     (Some(Box::new(printer)), [None, None])
                 } else {
                     let [px, py] = printer.into_axes().expect("independent axes");
@@ -313,7 +527,10 @@ impl StreamShaper {
                 };
                 let mut plants = plants.into_iter();
                 Kind::Hybrid {
-                    axes: Box::new(std::array::from_fn(|a| AxisLoop {
+                    mode,
+                    pipeline: None,
+                    ready: Vec::new(),
+                    axes: Some(Box::new(std::array::from_fn(|a| AxisLoop {
                         ctl: HybridFbf::new(Arc::new(FbfBasis::new(axes[a], ts_s, cfg)), hcfg),
                         plant: plants.next().flatten(),
                         plant_started: false,
@@ -322,7 +539,7 @@ impl StreamShaper {
                         limited_max_mm: 0.0,
                         cmd: Vec::with_capacity(cfg.batch),
                         measured: Vec::with_capacity(cfg.batch),
-                    })),
+                    }))),
                     coupled,
                     coupled_started: false,
                     window: cfg.window,
@@ -363,8 +580,9 @@ impl StreamShaper {
         ch: Channels,
         mut next: impl FnMut() -> Result<Option<Row>, RecordingError>,
     ) -> Result<PretrainSummary, RecordingError> {
+        self.land();
         let Kind::Hybrid {
-            axes,
+            axes: Some(axes),
             coupled,
             batch,
             ..
@@ -428,19 +646,56 @@ impl StreamShaper {
         Ok(summary)
     }
 
-    /// Batches in which the hybrid controllers' sanity bound replaced the hybrid command by
-    /// the standard one (both axes).
-    pub fn hybrid_fallbacks(&self) -> u64 {
-        match &self.kind {
-            Kind::Hybrid { axes, .. } => axes.iter().map(|l| l.ctl.fallbacks()).sum(),
-            _ => 0,
+    /// The hybrid axis loops once back from the workers (a block with them is collected
+    /// first: its commands wait for the next push or chunk end); `None` for the other
+    /// controllers.
+    fn loops(&mut self) -> Option<&mut [AxisLoop; 2]> {
+        self.land();
+        match &mut self.kind {
+            Kind::Hybrid { axes, .. } => Some(axes.as_deref_mut().expect("landed")),
+            _ => None,
         }
     }
 
+    /// Takes the axis loops back from the pipeline's workers, if they hold them, once
+    /// every block queued with them is done (its commands to `ready`).
+    fn land(&mut self) {
+        let Kind::Hybrid {
+            axes: axes @ None,
+            pipeline: Some(pipe),
+            ready,
+            window,
+            batch,
+            ..
+        } = &mut self.kind
+        else {
+            return;
+        };
+        pipe.send(None, Default::default(), (0, *window, *batch), true);
+        let back = pipe
+            .receive(0, ready)
+            .expect("the workers give the axis loops back");
+        *axes = Some(Box::new(back));
+    }
+
+    /// Hands out the commands collected from the workers.
+    fn take_ready(&mut self, out: &mut Vec<[f64; 2]>) {
+        if let Kind::Hybrid { ready, .. } = &mut self.kind {
+            out.append(ready);
+        }
+    }
+
+    /// Batches in which the hybrid controllers' sanity bound replaced the hybrid command by
+    /// the standard one (both axes), so far.
+    pub fn hybrid_fallbacks(&mut self) -> u64 {
+        self.loops()
+            .map_or(0, |axes| axes.iter().map(|l| l.ctl.fallbacks()).sum())
+    }
+
     /// The compensation the travel range made the controllers give up so far.
-    pub fn range_limits(&self) -> RangeLimits {
+    pub fn range_limits(&mut self) -> RangeLimits {
         let mut r = self.range_limits;
-        if let Kind::Hybrid { axes, .. } = &self.kind {
+        if let Some(axes) = self.loops() {
             for (a, l) in axes.iter().enumerate() {
                 r.samples[a] += l.limited_samples;
                 r.max_mm[a] = r.max_mm[a].max(l.limited_max_mm);
@@ -487,14 +742,14 @@ impl StreamShaper {
         if self.chunk_samples == 0 && self.last_cmd.is_some_and(|u| u != r) {
             // The machine was moved between chunks (homing): the virtual printer starts
             // again at rest there.
+            if let Some(axes) = self.loops() {
+                axes.iter_mut().for_each(|l| l.plant_started = false);
+            }
             if let Kind::Hybrid {
-                axes,
-                coupled_started,
-                ..
+                coupled_started, ..
             } = &mut self.kind
             {
                 *coupled_started = false;
-                axes.iter_mut().for_each(|l| l.plant_started = false);
             }
         }
         self.chunk_samples += 1;
@@ -523,6 +778,7 @@ impl StreamShaper {
             Kind::Hybrid { .. } => {
                 self.pending.push_back(r);
                 self.hybrid_blocks(out);
+                self.take_ready(out);
             }
         }
     }
@@ -530,21 +786,22 @@ impl StreamShaper {
     /// Runs the hybrid batches whose windows are complete: a coupled printer batch by
     /// batch for both axes together; independent axes once [`PARALLEL_BLOCK_SAMPLES`] are
     /// waiting (or at once while a chunk's end is padded), each axis over the whole block
-    /// on its own thread.
+    /// on its own thread — pipelined, the block goes to the workers and this returns at
+    /// once (the previous block collected first, its commands to `ready`).
     fn hybrid_blocks(&mut self, out: &mut Vec<[f64; 2]>) {
         let Kind::Hybrid {
-            axes,
-            coupled,
+            mode,
             window,
             batch,
             finishing,
             ..
-        } = &mut self.kind
+        } = &self.kind
         else {
             unreachable!("only the hybrid controller runs in blocks")
         };
-        let (window, batch) = (*window, *batch);
-        if coupled.is_some() {
+        let (window, batch, finishing) = (*window, *batch, *finishing);
+        let mode = *mode;
+        if mode == AxisMode::Lockstep {
             while self.pending.len() >= window {
                 self.batch(out);
             }
@@ -556,22 +813,53 @@ impl StreamShaper {
         }
         let available = (n - window) / batch + 1;
         let block = PARALLEL_BLOCK_SAMPLES.div_ceil(batch).max(1);
-        if available < block && !*finishing {
+        if available < block && !finishing {
             return;
         }
         let len = (available - 1) * batch + window;
         let refs: [Vec<f64>; 2] =
             std::array::from_fn(|a| self.pending.iter().take(len).map(|r| r[a]).collect());
+        self.pending.drain(..available * batch);
+        if mode == AxisMode::Pipelined && !finishing {
+            let Kind::Hybrid {
+                axes,
+                pipeline,
+                ready,
+                mode: stored_mode,
+                ..
+            } = &mut self.kind
+            else {
+                unreachable!()
+            };
+            if pipeline.is_none() {
+                match Pipeline::start() {
+                    Ok(p) => *pipeline = Some(Box::new(p)),
+                    Err(_) => {
+                        // No threads to be had: the caller's thread runs the blocks.
+                        *stored_mode = AxisMode::Blocks;
+                    }
+                }
+            }
+            if let Some(pipe) = pipeline {
+                let carry = axes.take().map(|b| *b);
+                pipe.send(carry, refs, (available, window, batch), false);
+                pipe.receive(PIPELINE_DEPTH, ready);
+                return;
+            }
+        }
+        self.land();
+        let Kind::Hybrid { axes, ready, .. } = &mut self.kind else {
+            unreachable!()
+        };
         let mut cmd: [Vec<f64>; 2] = std::array::from_fn(|_| Vec::with_capacity(available * batch));
-        let [lx, ly] = &mut **axes;
+        let [lx, ly] = &mut **axes.as_mut().expect("landed");
         let [cx, cy] = &mut cmd;
         both(
             available * batch >= PARALLEL_MIN_SAMPLES,
             || lx.run(&refs[0], available, window, batch, cx),
             || ly.run(&refs[1], available, window, batch, cy),
         );
-        out.extend(cmd[0].iter().zip(&cmd[1]).map(|(&x, &y)| [x, y]));
-        self.pending.drain(..available * batch);
+        ready.extend(cmd[0].iter().zip(&cmd[1]).map(|(&x, &y)| [x, y]));
     }
 
     /// Ends the chunk at rest at its last reference sample: appends the commands of every
@@ -596,6 +884,13 @@ impl StreamShaper {
             return;
         }
         let last = rest;
+        // The block with the workers is of pushed samples: its commands come first.
+        self.land();
+        let before = out.len();
+        self.take_ready(out);
+        if out.len() > before {
+            self.last_cmd = out.last().copied();
+        }
         let mut owed = self.unproduced();
         let max_tail = (MAX_TAIL_S / self.ts_s).ceil() as usize;
         let need_run = self.latency_samples().max(1);
@@ -652,6 +947,7 @@ impl StreamShaper {
                         plant.step(last);
                     }
                     _ => {
+                        let axes = axes.as_deref_mut().expect("landed");
                         for (l, &u) in axes.iter_mut().zip(&last) {
                             if let (Some(plant), true) = (&mut l.plant, l.plant_started) {
                                 plant.step(u);
@@ -696,7 +992,11 @@ impl StreamShaper {
                 *base = 0;
             }
             Kind::Fbs { ctl, .. } => ctl.iter_mut().for_each(StandardFbf::restart),
-            Kind::Hybrid { axes, .. } => axes.iter_mut().for_each(|l| l.ctl.restart()),
+            Kind::Hybrid { axes, .. } => axes
+                .as_deref_mut()
+                .expect("landed")
+                .iter_mut()
+                .for_each(|l| l.ctl.restart()),
         }
     }
 
@@ -727,7 +1027,7 @@ impl StreamShaper {
         }
         // The hybrid controller learns from the coupled printer running what is applied.
         if let Kind::Hybrid {
-            axes,
+            axes: Some(axes),
             coupled: Some(plant),
             coupled_started,
             ..
@@ -882,10 +1182,11 @@ mod tests {
     }
 
     #[test]
-    fn parallel_axis_blocks_equal_the_lockstep_loop_bit_for_bit() {
-        // Independent axes run whole blocks of batches on two threads; the lockstep loop
-        // steps one two-axis printer batch by batch. Same commands, same learning, same
-        // tails, including chunks that end inside a block and travel-range cuts.
+    fn parallel_and_pipelined_axis_blocks_equal_the_lockstep_loop_bit_for_bit() {
+        // Independent axes run whole blocks of batches on two threads, with the caller
+        // waiting or (pipelined) going on; the lockstep loop steps one two-axis printer
+        // batch by batch. Same commands, same learning, same tails, including chunks that
+        // end inside a block and travel-range cuts.
         let r = print_path("benchy-layers.gcode", 12.0);
         assert!(r.len() > 10_000);
         let mut p = Profile::paper_profile();
@@ -896,8 +1197,8 @@ mod tests {
         p.axes.x.limits.position_min_mm = lo;
         p.axes.x.limits.position_max_mm = hi;
         let c = Controller::from_name("hybrid").unwrap();
-        let run = |split: bool| {
-            let mut s = StreamShaper::build(c, &p, &p, SimOptions::default(), 1e-5, split).unwrap();
+        let run = |mode: AxisMode| {
+            let mut s = StreamShaper::build(c, &p, &p, SimOptions::default(), 1e-5, mode).unwrap();
             let (mut out, mut tail) = (Vec::new(), Vec::new());
             for (k, &v) in r.iter().enumerate() {
                 s.push(v, &mut out);
@@ -909,13 +1210,48 @@ mod tests {
             s.finish_chunk(&mut out, &mut tail);
             (out, tail, s.range_limits(), s.hybrid_fallbacks())
         };
-        let (split, lockstep) = (run(true), run(false));
-        assert!(split.2.samples[0] > 0, "the range cut some compensation");
-        assert_eq!(split.0.len(), r.len());
-        assert_eq!(split.0, lockstep.0, "commands");
-        assert_eq!(split.1, lockstep.1, "tails");
-        assert_eq!(split.2, lockstep.2, "range limits");
-        assert_eq!(split.3, lockstep.3, "fallbacks");
+        let lockstep = run(AxisMode::Lockstep);
+        for mode in [AxisMode::Blocks, AxisMode::Pipelined] {
+            let split = run(mode);
+            assert!(split.2.samples[0] > 0, "the range cut some compensation");
+            assert_eq!(split.0.len(), r.len());
+            assert_eq!(split.0, lockstep.0, "{mode:?}: commands");
+            assert_eq!(split.1, lockstep.1, "{mode:?}: tails");
+            assert_eq!(split.2, lockstep.2, "{mode:?}: range limits");
+            assert_eq!(split.3, lockstep.3, "{mode:?}: fallbacks");
+        }
+    }
+
+    #[test]
+    fn the_pipeline_hands_out_every_command_in_order_and_survives_queries() {
+        // Commands of a block with the workers come out later than the preview alone
+        // would give them, never lost, never out of order; asking for the counters in
+        // the middle of a chunk collects the block without losing its commands.
+        let r = print_path("cube.gcode", 6.0);
+        let p = Profile::paper_profile();
+        let c = Controller::from_name("hybrid").unwrap();
+        let run = |mode: AxisMode, query: bool| {
+            let mut s = StreamShaper::build(c, &p, &p, SimOptions::default(), 1e-5, mode).unwrap();
+            let (mut out, mut tail) = (Vec::new(), Vec::new());
+            let mut most_owed = 0;
+            for (k, &v) in r.iter().enumerate() {
+                s.push(v, &mut out);
+                most_owed = most_owed.max(k + 1 - out.len());
+                if query && k % 1777 == 0 {
+                    let _ = (s.range_limits(), s.hybrid_fallbacks());
+                }
+            }
+            s.finish_chunk(&mut out, &mut tail);
+            (out, tail, most_owed)
+        };
+        let blocks = run(AxisMode::Blocks, false);
+        let piped = run(AxisMode::Pipelined, true);
+        assert_eq!(piped.0, blocks.0);
+        assert_eq!(piped.1, blocks.1);
+        // The pipeline holds at most its depth in blocks back.
+        assert!(piped.2 > blocks.2, "{} vs {}", piped.2, blocks.2);
+        let most = blocks.2 + PIPELINE_DEPTH * (PARALLEL_BLOCK_SAMPLES + 20);
+        assert!(piped.2 <= most, "{} > {most}", piped.2);
     }
 
     #[test]
