@@ -358,10 +358,18 @@ impl Horizon {
                 .ls_first
                 .solve(&DVector::from_column_slice(window_ref));
         }
-        let past = self.past_effect();
+        self.solve_standard_given(window_ref, &self.past_effect())
+    }
+
+    /// [`Horizon::solve_standard`] with the past's effect ([`Horizon::past_effect`])
+    /// already computed (not used in the first window).
+    pub(crate) fn solve_standard_given(&self, window_ref: &[f64], past: &[f64]) -> DVector<f64> {
+        if self.j == 0 {
+            return self.solve_standard(window_ref);
+        }
         let r = DVector::from_iterator(
             window_ref.len(),
-            window_ref.iter().zip(&past).map(|(y, p)| y - p),
+            window_ref.iter().zip(past).map(|(y, p)| y - p),
         );
         self.basis.ls.solve(&r)
     }

@@ -178,9 +178,21 @@ pub const REFERENCE_FEATURES: usize = 2;
 /// the normal equations well conditioned); `before` is the reference sample preceding the
 /// window (for the velocity at its first sample).
 pub fn reference_features(window_ref: &[f64], before: f64, ts_s: f64) -> Vec<f64> {
+    let mut out = Vec::with_capacity(window_ref.len() * REFERENCE_FEATURES);
+    push_reference_features(window_ref, before, ts_s, 0, &mut out);
+    out
+}
+
+/// [`reference_features`] of samples `from..` of the window, appended to `out`.
+fn push_reference_features(
+    window_ref: &[f64],
+    before: f64,
+    ts_s: f64,
+    from: usize,
+    out: &mut Vec<f64>,
+) {
     let n = window_ref.len();
-    let mut out = Vec::with_capacity(n * REFERENCE_FEATURES);
-    for k in 0..n {
+    for k in from..n {
         let y = window_ref[k];
         let prev = if k == 0 { before } else { window_ref[k - 1] };
         let v = if k + 1 < n {
@@ -191,7 +203,21 @@ pub fn reference_features(window_ref: &[f64], before: f64, ts_s: f64) -> Vec<f64
         out.push(y * y.abs() / 100.0);
         out.push(v * v.abs() / 1e4);
     }
-    out
+}
+
+/// The filtered reference features of the last window, reused where the next one overlaps
+/// it: a sample's features and the filters' state through it do not change as the window
+/// slides by a batch, except from the last window's last sample on (its velocity was
+/// one-sided). Bit for bit what filtering the whole window again gives.
+#[derive(Debug, Clone, Default)]
+struct FeatureCache {
+    /// The last window's reference and filtered features.
+    window_ref: Vec<f64>,
+    rf: Vec<f64>,
+    /// The filters' states after sample (m + 1)·N_p − 1 of that window, m = 0, 1, …
+    at_batch_ends: Vec<[AxisFilter; REFERENCE_FEATURES]>,
+    /// The filters' states after its second-last sample.
+    second_last: Option<[AxisFilter; REFERENCE_FEATURES]>,
 }
 
 /// The weights ŵ = [ŵ_bias, ŵ_ypb (q), ŵ_epb (p), reference weights] (Eq. 36).
@@ -240,39 +266,44 @@ impl Weights {
         debug_assert_eq!(ypb_hist.len(), q - 1);
         debug_assert_eq!(e_hist.len(), p);
         let n = v.len();
-        // ŷ over [−(q−1), n) and e over [−p, n): histories, then the window.
+        // ŷ over [−(q−1), n): history, then the window.
         let mut y = Vec::with_capacity(q - 1 + n);
         y.extend_from_slice(ypb_hist);
         y.extend_from_slice(v);
-        let mut e = vec![0.0; p + n];
-        e[..p].copy_from_slice(e_hist);
         let use_ref = affine && !self.reference.is_empty();
         let base = if affine { self.bias } else { 0.0 };
         let (wy, we) = (&self.ypb[..], &self.epb[..]);
-        // The ŷ_pb and reference terms are known for the whole window: a FIR filter,
-        // computed first in vectorisable passes; only the e_pb terms are recursive.
-        let mut known = vec![base; n];
+        // `out` first accumulates ê. The ŷ_pb and reference terms are known for the whole
+        // window: a FIR filter, computed in vectorisable passes.
+        out.clear();
+        out.resize(n, base);
         for (i, &w) in wy.iter().enumerate() {
-            for (kn, yv) in known.iter_mut().zip(&y[i..i + n]) {
+            for (kn, yv) in out.iter_mut().zip(&y[i..i + n]) {
                 *kn += w * yv;
             }
         }
         if use_ref {
             let (r0, r1) = (self.reference[0], self.reference[1]);
-            for (kn, r) in known
+            for (kn, r) in out
                 .iter_mut()
                 .zip(ref_features.chunks_exact(REFERENCE_FEATURES))
             {
                 *kn += r0 * r[0] + r1 * r[1];
             }
         }
-        out.clear();
-        out.reserve(n);
-        for k in 0..n {
-            // ê(k) = [bias + Σ ŵ_ypb ŷ(k−q+1 … k) + reference terms] + Σ ŵ_epb e(k−p … k−1).
-            let acc = known[k] + crate::num::spd::dot(we, &e[k..k + p]);
-            e[p + k] = acc;
-            out.push(v[k] + acc);
+        // The e_pb terms, recursive: ê(k) = [known terms] + Σ ŵ_epb e(k−p … k−1), with e
+        // measured before the window and predicted (ê) in it. The term of e(k−1), computed
+        // the step before, is added last: the rest of the sum does not wait for it, so the
+        // chain from one step to the next is one multiply and one add.
+        let mut e = Vec::with_capacity(p + n);
+        e.extend_from_slice(e_hist);
+        let (we_older, w_newest) = we.split_at(p - 1);
+        let w_newest = w_newest[0];
+        for (k, (o, &vk)) in out.iter_mut().zip(v).enumerate() {
+            let older = crate::num::spd::dot(we_older, &e[k..k + p - 1]);
+            let acc = (*o + older) + w_newest * e[k + p - 1];
+            e.push(acc);
+            *o = vk + acc;
         }
     }
 }
@@ -344,6 +375,7 @@ pub struct HybridFbf {
     ref_before: Option<f64>,
     /// G_pb filters of the reference features (state after the last applied sample).
     rf_filters: Option<[AxisFilter; REFERENCE_FEATURES]>,
+    rf_cache: FeatureCache,
     batches_trained: usize,
     trusted: bool,
     /// (hybrid, physics) squared prediction errors of recent batches, for the trust gate.
@@ -414,6 +446,7 @@ impl HybridFbf {
             pending_rf: Vec::new(),
             ref_before: None,
             rf_filters: None,
+            rf_cache: FeatureCache::default(),
             batches_trained: 0,
             trusted: false,
             gate_history: Vec::new(),
@@ -626,6 +659,7 @@ impl HybridFbf {
         self.h = Horizon::new(self.h.basis.clone());
         self.ref_before = None;
         self.rf_filters = None;
+        self.rf_cache = FeatureCache::default();
         // ŷ_pb restarts at rest with the new horizon's model; lags from the old one would
         // read as a step that never happened.
         self.ypb_tail.clear();
@@ -672,8 +706,14 @@ impl HybridFbf {
         );
         let rf = self.window_features(window_ref);
         let mut hybrid = self.use_hybrid();
+        // Ψ̃_PC γ_P, for the hybrid solve and the standard one it is checked against.
+        let past = if hybrid {
+            self.h.past_effect()
+        } else {
+            Vec::new()
+        };
         let gamma_h = if hybrid {
-            self.solve_hybrid(window_ref, &rf, self.cfg.guarded)
+            self.solve_hybrid(window_ref, &rf, &past, self.cfg.guarded)
         } else {
             None
         };
@@ -686,7 +726,7 @@ impl HybridFbf {
             // drifted (it happened hours into a slow print, far from the training data) is
             // caught here, before its command is applied: the batch is standard FBF and
             // the gate must re-earn trust.
-            let gamma_s = self.h.solve_standard(window_ref);
+            let gamma_s = self.h.solve_standard_given(window_ref, &past);
             let (mut uh, mut us) = (Vec::with_capacity(np), Vec::with_capacity(np));
             self.h.store(&gamma_h);
             self.h.batch_samples(&mut uh);
@@ -751,24 +791,61 @@ impl HybridFbf {
             return Vec::new();
         }
         let before = self.ref_before.unwrap_or(window_ref[0]);
-        let mut rf = reference_features(window_ref, before, self.h.basis.axis().ts_s());
-        if self.cfg.features == Features::FilteredReference {
-            let np = self.h.basis.config().batch;
+        let ts_s = self.h.basis.axis().ts_s();
+        if self.cfg.features != Features::FilteredReference {
+            return reference_features(window_ref, before, ts_s);
+        }
+        let n = window_ref.len();
+        let np = self.h.basis.config().batch;
+        let nr = REFERENCE_FEATURES;
+        let c = &mut self.rf_cache;
+        let same = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+        // The window slid by one batch since the last one, from the same filter states.
+        let reuse = self.rf_filters.is_some()
+            && n > 2 * np
+            && c.window_ref.len() == n
+            && c.second_last.is_some()
+            && self.ref_before.map(f64::to_bits) == Some(c.window_ref[np - 1].to_bits())
+            && same(&c.window_ref[np..], &window_ref[..n - np]);
+        let keep = if reuse { n - np - 1 } else { 0 };
+        let mut rf = Vec::with_capacity(n * nr);
+        let mut ends = Vec::with_capacity(n / np);
+        if reuse {
+            rf.extend_from_slice(&c.rf[np * nr..(np + keep) * nr]);
+            // Batch end m here is batch end m + 1 there, for the ends before `keep`.
+            ends.extend_from_slice(&c.at_batch_ends[1..=keep / np]);
+        }
+        push_reference_features(window_ref, before, ts_s, keep, &mut rf);
+        let mut f = if reuse {
+            c.second_last.expect("checked")
+        } else {
             let axis = *self.h.basis.axis();
-            let filters = self
+            *self
                 .rf_filters
-                .get_or_insert_with(|| std::array::from_fn(|i| axis.filter_at_rest(rf[i])));
-            for (i, stored) in filters.iter_mut().enumerate() {
-                let mut f = *stored;
-                for k in 0..window_ref.len() {
-                    let x = &mut rf[k * REFERENCE_FEATURES + i];
-                    *x = f.push(*x);
-                    if k + 1 == np {
-                        *stored = f;
-                    }
-                }
+                .get_or_insert_with(|| std::array::from_fn(|i| axis.filter_at_rest(rf[i])))
+        };
+        let mut second_last = None;
+        for k in keep..n {
+            for (i, fi) in f.iter_mut().enumerate() {
+                let x = &mut rf[k * nr + i];
+                *x = fi.push(*x);
+            }
+            if (k + 1) % np == 0 {
+                ends.push(f);
+            }
+            if k + 2 == n {
+                second_last = Some(f);
             }
         }
+        // The filters advance by the batch about to be applied.
+        self.rf_filters = Some(ends[0]);
+        let c = &mut self.rf_cache;
+        c.window_ref.clear();
+        c.window_ref.extend_from_slice(window_ref);
+        c.rf.clear();
+        c.rf.extend_from_slice(&rf);
+        c.at_batch_ends = ends;
+        c.second_last = second_last;
         rf
     }
 
@@ -837,14 +914,20 @@ impl HybridFbf {
     /// model that claims the command has lost (or multiplied) its effect — or whose error
     /// recursion has become unstable — would turn the solve into an explosion. The caller
     /// then uses standard FBF for the batch.
-    fn solve_hybrid(&self, window_ref: &[f64], rf: &[f64], guarded: bool) -> Option<DVector<f64>> {
+    fn solve_hybrid(
+        &self,
+        window_ref: &[f64],
+        rf: &[f64],
+        past: &[f64],
+        guarded: bool,
+    ) -> Option<DVector<f64>> {
         let w = self.weights.as_ref().expect("trained");
         let nw = window_ref.len();
         // Unalterable part and the past's effect: ŷ_h with γ_C = 0 (Eq. 24 without the
-        // γ_C term) — the recursion on ŷ_P = Ψ̃_PC γ_P with the measured histories.
-        let past = self.h.past_effect();
+        // γ_C term) — the recursion on ŷ_P = Ψ̃_PC γ_P (`past`) with the measured
+        // histories.
         let mut free = Vec::with_capacity(nw);
-        w.window_response(&past, &self.ypb_tail, &self.e_tail, rf, true, &mut free);
+        w.window_response(past, &self.ypb_tail, &self.e_tail, rf, true, &mut free);
         let r: Vec<f64> = window_ref.iter().zip(&free).map(|(y, f)| y - f).collect();
         // L_dd,a Ψ̃_C: column c is the response h to the first current column, delayed by
         // c·κ (both operators are causal and time-invariant).
@@ -973,39 +1056,39 @@ fn batch_sums(
 /// of O(m²·n); then Cholesky (no inverse). Falls back to QR of M when MᵀM is not
 /// numerically positive definite.
 pub fn solve_shifted(h: &[f64], kappa: usize, m: usize, r: &[f64]) -> DVector<f64> {
+    use crate::num::spd::dot;
     let n = h.len();
-    let mut gram = DMatrix::zeros(m, m);
-    let mut cum = vec![0.0; n];
+    // MᵀM row-major (solve_spd_in_place reads the lower triangle).
+    let mut a = vec![0.0; m * m];
     for d in 0..m {
         let lag = d * kappa;
         if lag >= n {
             break;
         }
-        // cum[t] = Σ_{s ≤ t} h(s) h(s + dκ).
-        let mut acc = 0.0;
-        for (c, (x, y)) in cum.iter_mut().zip(h.iter().zip(&h[lag..])) {
-            acc += x * y;
-            *c = acc;
-        }
-        for a in 0..m - d {
-            let b = a + d;
-            if b * kappa < n {
-                let v = cum[n - 1 - b * kappa];
-                gram[(a, b)] = v;
-                gram[(b, a)] = v;
-            }
+        // Entry (c, c + d) sums t < n − (c + d)κ: from the largest c (the shortest sum)
+        // down, each adds one κ-sample block — short independent dot products, where a
+        // running prefix sum would be one long chain of dependent additions.
+        let len = n - lag;
+        let count = (m - d).min(len.div_ceil(kappa));
+        let (mut acc, mut t0) = (0.0, 0);
+        for c in (0..count).rev() {
+            let end = len - c * kappa;
+            acc += dot(&h[t0..end], &h[t0 + lag..end + lag]);
+            t0 = end;
+            a[(c + d) * m + c] = acc;
+            a[c * m + c + d] = acc;
         }
     }
-    let rhs = DVector::from_fn(m, |c, _| {
-        let lag = c * kappa;
-        if lag >= n {
-            0.0
-        } else {
-            h[..n - lag].iter().zip(&r[lag..]).map(|(x, y)| x * y).sum()
-        }
-    });
-    let mut a: Vec<f64> = (0..m * m).map(|k| gram[(k / m, k % m)]).collect();
-    let mut x: Vec<f64> = rhs.iter().copied().collect();
+    let mut x: Vec<f64> = (0..m)
+        .map(|c| {
+            let lag = c * kappa;
+            if lag >= n {
+                0.0
+            } else {
+                dot(&h[..n - lag], &r[lag..])
+            }
+        })
+        .collect();
     if solve_spd_in_place(&mut a, &mut x) {
         DVector::from_vec(x)
     } else {
@@ -1188,6 +1271,43 @@ mod tests {
             "infinite memory: {other_inf} vs {same_inf}"
         );
         assert!(same < same_inf, "{same} vs {same_inf}");
+    }
+
+    #[test]
+    fn reused_window_features_equal_filtering_the_whole_window_bit_for_bit() {
+        // Each window's filtered reference features, taken partly from the last window,
+        // are what filtering the whole window from the same filter states gives.
+        let p = crate::profile::Profile::paper_profile();
+        let ts = p.sample_time_s;
+        let cfg = HybridConfig::improved_fbf();
+        let basis = Arc::new(FbfBasis::new(&p.axes.x.model, ts, cfg));
+        let mut c = HybridFbf::new(basis, HybridConfig::improved());
+        let r: Vec<f64> = (0..3000)
+            .map(|k| 20.0 * (k as f64 * ts * 2.0 * PI * 0.9).sin().powi(3))
+            .collect();
+        let mut reused = 0;
+        let mut k = 0;
+        while k + cfg.window <= r.len() {
+            let w = &r[k..k + cfg.window];
+            let mut fresh = c.clone();
+            fresh.rf_cache = FeatureCache::default();
+            let whole = fresh.window_features(w);
+            reused += usize::from(c.rf_cache.second_last.is_some());
+            let mut cached = c.clone();
+            let got = cached.window_features(w);
+            assert_eq!(
+                got.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                whole.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                "window at {k}"
+            );
+            // Apply the batch as the loop does (a plant that is the model itself).
+            let mut out = Vec::new();
+            c.next_batch(w, &mut out);
+            let y = c.predict_pending();
+            c.observe(&y);
+            k += cfg.batch;
+        }
+        assert!(reused > 100, "{reused}");
     }
 
     #[test]

@@ -50,9 +50,9 @@ pub const PARALLEL_MIN_SAMPLES: usize = 50;
 /// than the preview alone; nothing else changes (the commands are the same, bit for bit).
 pub const PARALLEL_BLOCK_SAMPLES: usize = 1000;
 
-/// Runs `a` and `b`, on two threads when `parallel`.
+/// Runs `a` and `b`, on two threads when `parallel` (and the pool has two).
 fn both(parallel: bool, a: impl FnOnce() + Send, b: impl FnOnce() + Send) {
-    if parallel {
+    if parallel && rayon::current_num_threads() > 1 {
         rayon::join(a, b);
     } else {
         a();

@@ -66,7 +66,8 @@ impl AxisForces {
         let mut f =
             self.drag_kg_mm * v_mm_s * v_mm_s.abs() + self.cable_kg_mm_s2 * y_mm * y_mm.abs();
         if self.friction_mn != 0.0 {
-            f += self.friction_mn * (v_mm_s * self.inv_friction_velocity_s_mm).tanh();
+            f += self.friction_mn
+                * crate::num::tanh_abs_accurate(v_mm_s * self.inv_friction_velocity_s_mm);
         }
         if self.slope_per_mm != 0.0 {
             let factor = (1.0 + self.slope_per_mm * y_mm).max(MIN_STIFFNESS_FACTOR);
