@@ -261,50 +261,128 @@ impl Weights {
         affine: bool,
         out: &mut Vec<f64>,
     ) {
+        let input = WindowInput {
+            v,
+            ypb_hist,
+            e_hist,
+            ref_features,
+            affine,
+        };
+        self.known_terms(&input, out);
+        let mut e: Vec<[f64; 1]> = Vec::with_capacity(e_hist.len() + v.len());
+        e.extend(e_hist.iter().map(|&x| [x]));
+        let mut known: Vec<[f64; 1]> = out.iter().map(|&x| [x]).collect();
+        error_recursion(&self.epb, &mut e, &mut known);
+        for ((o, k), &vk) in out.iter_mut().zip(&known).zip(v) {
+            *o = vk + k[0];
+        }
+    }
+
+    /// Two window responses at once, each exactly [`Weights::window_response`] of its
+    /// input: the two recursions step together, two to a vector register (the solve needs
+    /// the free response and the basis response of every window).
+    pub fn window_response_pair(
+        &self,
+        a: &WindowInput,
+        b: &WindowInput,
+        out_a: &mut Vec<f64>,
+        out_b: &mut Vec<f64>,
+    ) {
+        assert_eq!(a.v.len(), b.v.len(), "windows of the same length");
+        self.known_terms(a, out_a);
+        self.known_terms(b, out_b);
+        let mut e: Vec<[f64; 2]> = Vec::with_capacity(a.e_hist.len() + a.v.len());
+        e.extend(a.e_hist.iter().zip(b.e_hist).map(|(&x, &y)| [x, y]));
+        let mut known: Vec<[f64; 2]> = out_a.iter().zip(&*out_b).map(|(&x, &y)| [x, y]).collect();
+        error_recursion(&self.epb, &mut e, &mut known);
+        for (k, s) in known.iter().enumerate() {
+            out_a[k] = a.v[k] + s[0];
+            out_b[k] = b.v[k] + s[1];
+        }
+    }
+
+    /// The known part of ê over the window into `out`: the bias, ŷ_pb and reference terms
+    /// (a FIR filter: the whole window is known, so vectorisable passes).
+    fn known_terms(&self, w: &WindowInput, out: &mut Vec<f64>) {
         let q = self.ypb.len();
-        let p = self.epb.len();
-        debug_assert_eq!(ypb_hist.len(), q - 1);
-        debug_assert_eq!(e_hist.len(), p);
-        let n = v.len();
+        debug_assert_eq!(w.ypb_hist.len(), q - 1);
+        debug_assert_eq!(w.e_hist.len(), self.epb.len());
+        let n = w.v.len();
         // ŷ over [−(q−1), n): history, then the window.
         let mut y = Vec::with_capacity(q - 1 + n);
-        y.extend_from_slice(ypb_hist);
-        y.extend_from_slice(v);
-        let use_ref = affine && !self.reference.is_empty();
-        let base = if affine { self.bias } else { 0.0 };
-        let (wy, we) = (&self.ypb[..], &self.epb[..]);
-        // `out` first accumulates ê. The ŷ_pb and reference terms are known for the whole
-        // window: a FIR filter, computed in vectorisable passes.
+        y.extend_from_slice(w.ypb_hist);
+        y.extend_from_slice(w.v);
         out.clear();
-        out.resize(n, base);
-        for (i, &w) in wy.iter().enumerate() {
+        out.resize(n, if w.affine { self.bias } else { 0.0 });
+        for (i, &wy) in self.ypb.iter().enumerate() {
             for (kn, yv) in out.iter_mut().zip(&y[i..i + n]) {
-                *kn += w * yv;
+                *kn += wy * yv;
             }
         }
-        if use_ref {
+        if w.affine && !self.reference.is_empty() {
             let (r0, r1) = (self.reference[0], self.reference[1]);
             for (kn, r) in out
                 .iter_mut()
-                .zip(ref_features.chunks_exact(REFERENCE_FEATURES))
+                .zip(w.ref_features.chunks_exact(REFERENCE_FEATURES))
             {
                 *kn += r0 * r[0] + r1 * r[1];
             }
         }
-        // The e_pb terms, recursive: ê(k) = [known terms] + Σ ŵ_epb e(k−p … k−1), with e
-        // measured before the window and predicted (ê) in it. The term of e(k−1), computed
-        // the step before, is added last: the rest of the sum does not wait for it, so the
-        // chain from one step to the next is one multiply and one add.
-        let mut e = Vec::with_capacity(p + n);
-        e.extend_from_slice(e_hist);
-        let (we_older, w_newest) = we.split_at(p - 1);
-        let w_newest = w_newest[0];
-        for (k, (o, &vk)) in out.iter_mut().zip(v).enumerate() {
-            let older = crate::num::spd::dot(we_older, &e[k..k + p - 1]);
-            let acc = (*o + older) + w_newest * e[k + p - 1];
-            e.push(acc);
-            *o = vk + acc;
+    }
+}
+
+/// What [`Weights::window_response`] runs on (see there).
+#[derive(Debug, Clone, Copy)]
+pub struct WindowInput<'a> {
+    /// ŷ_pb over the window.
+    pub v: &'a [f64],
+    /// The q − 1 values of ŷ_pb before it.
+    pub ypb_hist: &'a [f64],
+    /// The p measured errors before it.
+    pub e_hist: &'a [f64],
+    /// The window's reference features (n × 2), when the model has them.
+    pub ref_features: &'a [f64],
+    /// With the bias and reference terms.
+    pub affine: bool,
+}
+
+/// The e_pb recursion of `L` windows at once (lane l of every element is window l):
+/// ê(k) = known(k) + Σ ŵ_epb e(k−p … k−1), e measured before the window (`e` holds those
+/// p values) and predicted (ê) in it; `known` becomes ê. The term of e(k−1), computed the
+/// step before, is added last: the rest of the sum does not wait for it, so the chain from
+/// one step to the next is one multiply and one add. Each lane's arithmetic is the same
+/// whatever `L`.
+#[inline(always)]
+fn error_recursion<const L: usize>(we: &[f64], e: &mut Vec<[f64; L]>, known: &mut [[f64; L]]) {
+    let p = we.len();
+    let (older, newest) = we.split_at(p - 1);
+    let newest = newest[0];
+    let chunks = older.len() / 4;
+    for kn in known.iter_mut() {
+        let k = e.len() - p;
+        let hist = &e[k..k + p - 1];
+        let mut acc = [[0.0f64; L]; 4];
+        for (wc, hc) in older.chunks_exact(4).zip(hist.chunks_exact(4)) {
+            for j in 0..4 {
+                for l in 0..L {
+                    acc[j][l] += wc[j] * hc[j][l];
+                }
+            }
         }
+        let mut tail = [0.0f64; L];
+        for (w, h) in older[4 * chunks..].iter().zip(&hist[4 * chunks..]) {
+            for l in 0..L {
+                tail[l] += w * h[l];
+            }
+        }
+        let last = e[k + p - 1];
+        let mut s = [0.0f64; L];
+        for l in 0..L {
+            let o = (acc[0][l] + acc[1][l]) + (acc[2][l] + acc[3][l]) + tail[l];
+            s[l] = (kn[l] + o) + newest * last[l];
+        }
+        e.push(s);
+        *kn = s;
     }
 }
 
@@ -611,8 +689,9 @@ impl HybridFbf {
             }
             self.batches_trained += 1;
         }
-        *ypb_tail = ylag.split_off(ylag.len() - (q - 1));
-        *e_tail = elag.split_off(elag.len() - p);
+        ylag.drain(..ylag.len() - (q - 1));
+        elag.drain(..elag.len() - p);
+        (*ypb_tail, *e_tail) = (ylag, elag);
     }
 
     /// Stops learning: from now on the measurements passed to [`HybridFbf::observe`] are
@@ -926,22 +1005,31 @@ impl HybridFbf {
         // Unalterable part and the past's effect: ŷ_h with γ_C = 0 (Eq. 24 without the
         // γ_C term) — the recursion on ŷ_P = Ψ̃_PC γ_P (`past`) with the measured
         // histories.
-        let mut free = Vec::with_capacity(nw);
-        w.window_response(past, &self.ypb_tail, &self.e_tail, rf, true, &mut free);
-        let r: Vec<f64> = window_ref.iter().zip(&free).map(|(y, f)| y - f).collect();
         // L_dd,a Ψ̃_C: column c is the response h to the first current column, delayed by
-        // c·κ (both operators are causal and time-invariant).
+        // c·κ (both operators are causal and time-invariant). Both responses in one pass.
         let psi = self.h.basis.psi_tilde();
-        let col0: Vec<f64> = psi.column(0).iter().copied().collect();
-        let mut h = Vec::with_capacity(nw);
-        w.window_response(
-            &col0,
-            &vec![0.0; self.cfg.q - 1],
-            &vec![0.0; self.cfg.p],
-            &[],
-            false,
+        let col0 = psi.column(0);
+        let (zeros_y, zeros_e) = (vec![0.0; self.cfg.q - 1], vec![0.0; self.cfg.p]);
+        let (mut free, mut h) = (Vec::with_capacity(nw), Vec::with_capacity(nw));
+        w.window_response_pair(
+            &WindowInput {
+                v: past,
+                ypb_hist: &self.ypb_tail,
+                e_hist: &self.e_tail,
+                ref_features: rf,
+                affine: true,
+            },
+            &WindowInput {
+                v: col0.as_slice(),
+                ypb_hist: &zeros_y,
+                e_hist: &zeros_e,
+                ref_features: &[],
+                affine: false,
+            },
+            &mut free,
             &mut h,
         );
+        let r: Vec<f64> = window_ref.iter().zip(&free).map(|(y, f)| y - f).collect();
         let (mut diff, mut norm) = (0.0, 0.0);
         for (a, b) in h.iter().zip(&col0) {
             diff += (a - b) * (a - b);

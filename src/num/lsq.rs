@@ -13,10 +13,10 @@ pub const RANK_TOLERANCE: f64 = 1e-12;
 /// A factored least-squares problem.
 #[derive(Debug, Clone)]
 pub enum LeastSquares {
-    /// Full column rank: Qᵀ (n × m) and R (n × n, upper triangular).
+    /// Full column rank: thin Q (rows × n) and R (n × n, upper triangular).
     Qr {
-        /// Transposed thin Q.
-        qt: DMatrix<f64>,
+        /// Thin Q, column-major: Qᵀb is one contiguous dot product per column.
+        q: DMatrix<f64>,
         /// Upper-triangular R.
         r: DMatrix<f64>,
     },
@@ -32,10 +32,7 @@ impl LeastSquares {
         let max = (0..r.ncols()).map(|j| r[(j, j)].abs()).fold(0.0, f64::max);
         let full_rank = (0..r.ncols()).all(|j| r[(j, j)].abs() > RANK_TOLERANCE * max);
         if full_rank {
-            LeastSquares::Qr {
-                qt: qr.q().transpose(),
-                r,
-            }
+            LeastSquares::Qr { q: qr.q(), r }
         } else {
             LeastSquares::Svd(Box::new(m.clone().svd(true, true)))
         }
@@ -44,8 +41,12 @@ impl LeastSquares {
     /// The least-squares solution for `b`.
     pub fn solve(&self, b: &DVector<f64>) -> DVector<f64> {
         match self {
-            LeastSquares::Qr { qt, r } => {
-                let qtb = qt * b;
+            LeastSquares::Qr { q, r } => {
+                let b = b.as_slice();
+                let qtb = DVector::from_iterator(
+                    q.ncols(),
+                    q.column_iter().map(|c| super::spd::dot(c.as_slice(), b)),
+                );
                 r.solve_upper_triangular(&qtb)
                     .expect("R has a non-zero diagonal")
             }
