@@ -1399,6 +1399,40 @@ mod tests {
     }
 
     #[test]
+    fn paired_window_responses_equal_single_ones_bit_for_bit() {
+        let (q, p, nw) = (4, 10, 200);
+        let mut w = weights(q, p);
+        w.reference = vec![0.2, -0.1];
+        let v: Vec<f64> = (0..nw).map(|k| (k as f64 * 0.3).sin() * 10.0).collect();
+        let col: Vec<f64> = (0..nw).map(|k| (-(k as f64) / 40.0).exp()).collect();
+        let yh: Vec<f64> = (0..q - 1).map(|i| 5.0 + i as f64).collect();
+        let eh: Vec<f64> = (0..p).map(|l| 0.01 * (l as f64).cos()).collect();
+        let rf: Vec<f64> = (0..2 * nw).map(|i| (i as f64 * 0.01).sin()).collect();
+        let (zy, ze) = (vec![0.0; q - 1], vec![0.0; p]);
+        let a = WindowInput {
+            v: &v,
+            ypb_hist: &yh,
+            e_hist: &eh,
+            ref_features: &rf,
+            affine: true,
+        };
+        let b = WindowInput {
+            v: &col,
+            ypb_hist: &zy,
+            e_hist: &ze,
+            ref_features: &[],
+            affine: false,
+        };
+        let (mut pa, mut pb, mut sa, mut sb) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        w.window_response_pair(&a, &b, &mut pa, &mut pb);
+        w.window_response(&v, &yh, &eh, &rf, true, &mut sa);
+        w.window_response(&col, &zy, &ze, &[], false, &mut sb);
+        let bits = |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&pa), bits(&sa));
+        assert_eq!(bits(&pb), bits(&sb));
+    }
+
+    #[test]
     fn shifted_least_squares_equals_dense_qr() {
         let n = 200;
         let kappa = 10;
