@@ -52,8 +52,11 @@ const KINK_LEVELS: usize = 4;
 const FRICTION_ZONE_SCALES: f64 = 4.0;
 
 /// In the friction zone a substep is bisected until h·F/(m·v_s) is at most this (RK4 then
-/// damps the fast friction-relaxation mode accurately; its stability limit is 2.78)…
-const FRICTION_RATE_LIMIT: f64 = 0.25;
+/// damps the fast friction-relaxation mode to within 5e-4 of e^(−h·rate) per step; its
+/// stability limit is 2.78)… Half as strict (0.25) put twice the force evaluations into
+/// the zone and changed the kitchen-sink axis' difference to plain RK4 at 1000 substeps
+/// from 2.19e-8 to 2.18e-8 mm (`model::tests`): the zone's error is elsewhere.
+const FRICTION_RATE_LIMIT: f64 = 0.5;
 
 /// …and the velocity changes by at most this many v_s in it, so the tanh transition of a
 /// reversal is resolved.
