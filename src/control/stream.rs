@@ -11,6 +11,11 @@
 //!
 //! The hybrid controller learns from a virtual printer run in the loop, batch by batch
 //! (paper Eq. 27–28), on exactly the command stream that is emitted, tails included.
+//!
+//! When that printer's axes are independent, each axis runs whole blocks of batches on a
+//! worker thread of its own (the axis loop travels with the blocks) while the calling
+//! thread goes on planning and writing; commands come out a few blocks later, bit for bit
+//! those of the one-thread loop ([`AxisMode`]).
 
 use std::collections::VecDeque;
 use std::sync::{mpsc, Arc};
