@@ -3,7 +3,8 @@
 //! PrusaSlicer 2.3.3: a 1 h 02 min 53 s print as planned with the paper printer's profile,
 //! as in docs/PERFORMANCE.md). Real-time factor = print duration / time per iteration; the
 //! figures (best of three, with the hybrid job's ratio to the fbs job in the same run) are
-//! printed before the measurements. The hybrid job runs its two axes on two threads.
+//! printed before the measurements. The hybrid job runs each axis on a worker thread of its
+//! own, pipelined with the writing.
 
 use std::hint::black_box;
 use std::time::Instant;
