@@ -1002,11 +1002,11 @@ impl HybridFbf {
     ) -> Option<DVector<f64>> {
         let w = self.weights.as_ref().expect("trained");
         let nw = window_ref.len();
-        // Unalterable part and the past's effect: ŷ_h with γ_C = 0 (Eq. 24 without the
-        // γ_C term) — the recursion on ŷ_P = Ψ̃_PC γ_P (`past`) with the measured
-        // histories.
-        // L_dd,a Ψ̃_C: column c is the response h to the first current column, delayed by
-        // c·κ (both operators are causal and time-invariant). Both responses in one pass.
+        // Two responses, in one pass: `free`, the unalterable part and the past's effect
+        // (ŷ_h with γ_C = 0, Eq. 24 without the γ_C term: the recursion on
+        // ŷ_P = Ψ̃_PC γ_P = `past` with the measured histories), and `h`, for L_dd,a Ψ̃_C:
+        // column c is the response to the first current column delayed by c·κ (both
+        // operators are causal and time-invariant).
         let psi = self.h.basis.psi_tilde();
         let col0 = psi.column(0);
         let (zeros_y, zeros_e) = (vec![0.0; self.cfg.q - 1], vec![0.0; self.cfg.p]);

@@ -589,6 +589,7 @@ impl StreamShaper {
         let Kind::Hybrid {
             axes: Some(axes),
             coupled,
+            mode,
             batch,
             ..
         } = &mut self.kind
@@ -647,7 +648,11 @@ impl StreamShaper {
             l.ctl.freeze();
             l.plant = None;
         }
+        // No printer in the loop any more: each axis runs on its own predictions.
         *coupled = None;
+        if *mode == AxisMode::Lockstep {
+            *mode = AxisMode::for_this_thread();
+        }
         Ok(summary)
     }
 
@@ -1257,6 +1262,45 @@ mod tests {
         assert!(piped.2 > blocks.2, "{} vs {}", piped.2, blocks.2);
         let most = blocks.2 + PIPELINE_DEPTH * (PARALLEL_BLOCK_SAMPLES + 20);
         assert!(piped.2 <= most, "{} > {most}", piped.2);
+    }
+
+    #[test]
+    fn a_coupled_printer_trained_from_a_recording_still_gives_every_command() {
+        // Training from a recording drops the printer in the loop: a coupled printer's
+        // stream then shapes on the model's own predictions, axis by axis.
+        use crate::profile::Effect;
+        let mut p = Profile::paper_profile();
+        p.axes.x.effects.push(Effect::AxisCoupling {
+            source_axis: 1,
+            coefficient: 0.02,
+        });
+        let c = Controller::from_name("hybrid").unwrap();
+        let mut s = StreamShaper::new(c, &p, &p, SimOptions::default(), 1e-5).unwrap();
+        let ch = Channels {
+            cmd: [true, true],
+            pos: [true, true],
+            acc: [false, false],
+        };
+        let mut k = 0;
+        s.pretrain_rows(ch, || {
+            k += 1;
+            let t = k as f64 * 1e-3;
+            let u = (t * 3.0).sin();
+            Ok((k <= 4000).then_some(Row {
+                t_s: t,
+                cmd: [u, 0.5 * u],
+                pos: [0.99 * u, 0.5 * u],
+                acc: [f64::NAN; 2],
+            }))
+        })
+        .unwrap();
+        let r = print_path("cube.gcode", 3.0);
+        let (mut out, mut tail) = (Vec::new(), Vec::new());
+        for &v in &r {
+            s.push(v, &mut out);
+        }
+        s.finish_chunk(&mut out, &mut tail);
+        assert_eq!(out.len(), r.len());
     }
 
     #[test]
