@@ -52,11 +52,12 @@ const KINK_LEVELS: usize = 4;
 const FRICTION_ZONE_SCALES: f64 = 4.0;
 
 /// In the friction zone a substep is bisected until h·F/(m·v_s) is at most this (RK4 then
-/// damps the fast friction-relaxation mode to within 5e-4 of e^(−h·rate) per step; its
-/// stability limit is 2.78)… Half as strict (0.25) put twice the force evaluations into
-/// the zone and changed the kitchen-sink axis' difference to plain RK4 at 1000 substeps
-/// from 2.19e-8 to 2.18e-8 mm (`model::tests`): the zone's error is elsewhere.
-const FRICTION_RATE_LIMIT: f64 = 0.5;
+/// damps the fast friction-relaxation mode by R(1) = 0.375 per step against e^(−1) = 0.368;
+/// its stability limit is 2.78)… Stricter limits put more force evaluations into the zone
+/// for hardly any accuracy: 0.25, 0.5 and 1.0 give the kitchen-sink axis' difference to
+/// plain RK4 at 1000 substeps of 2.18e-8, 2.19e-8 and 2.86e-8 mm (`model::tests`), and at
+/// 1.0 the default printer's y axis (F/(m·v_s) = 3000/s at Ts/3) rests without bisection.
+const FRICTION_RATE_LIMIT: f64 = 1.0;
 
 /// …and the velocity changes by at most this many v_s in it, so the tanh transition of a
 /// reversal is resolved.
