@@ -268,23 +268,30 @@ impl Horizon {
     /// Window j ≥ 1: the model's prediction over the window from everything already fixed
     /// (the state, and the past functions that straddle the window start) — Ψ̃_PC γ_P.
     pub(crate) fn past_effect(&self) -> Vec<f64> {
+        let mut out = Vec::new();
+        self.past_effect_into(&mut out);
+        out
+    }
+
+    /// [`Horizon::past_effect`] into `out`.
+    pub(crate) fn past_effect_into(&self, out: &mut Vec<f64>) {
         let st = self.model.state();
         let o = &self.basis.state_response;
         let sf = &self.basis.straddle_filtered;
         let first = self.first_current();
         let nw = self.basis.config.window;
-        let mut out = vec![0.0; nw];
+        out.clear();
+        out.resize(nw, 0.0);
         for (c, x) in [st.y_mm, st.v_mm_s, st.u_mm].into_iter().enumerate() {
-            axpy(&mut out, x, o.column(c).as_slice());
+            axpy(out, x, o.column(c).as_slice());
         }
         for m in 1..=self.basis.config.degree.min(first) {
             axpy(
-                &mut out,
+                out,
                 self.coeffs.gamma[first - m],
                 sf.column(m - 1).as_slice(),
             );
         }
-        out
     }
 
     /// Stores the solved current coefficients of window j (all of them; the ones past the

@@ -40,7 +40,7 @@ use nalgebra::{DMatrix, DVector};
 
 use super::fbs::{run_receding, FbfBasis, FbfConfig, Horizon};
 use crate::model::AxisFilter;
-use crate::num::ridge::lagged_products;
+use crate::num::ridge::lagged_products_into;
 use crate::num::spd::solve_spd_in_place;
 use crate::num::{LeastSquares, RecursiveRidge};
 
@@ -234,6 +234,16 @@ pub struct Weights {
 }
 
 impl Weights {
+    /// Overwrites the weights from the solution vector [bias, ŷ_pb…, e_pb…, reference…]
+    /// (the same layout as [`Weights::from_vector`]).
+    fn set_from_slice(&mut self, w: &[f64]) {
+        let (q, p) = (self.ypb.len(), self.epb.len());
+        self.bias = w[0];
+        self.ypb.copy_from_slice(&w[1..1 + q]);
+        self.epb.copy_from_slice(&w[1 + q..1 + q + p]);
+        self.reference.copy_from_slice(&w[1 + q + p..]);
+    }
+
     fn from_vector(w: &DVector<f64>, q: usize, p: usize) -> Weights {
         Weights {
             bias: w[0],
@@ -268,12 +278,20 @@ impl Weights {
             ref_features,
             affine,
         };
-        self.known_terms(&input, out);
-        let mut e: Vec<[f64; 1]> = Vec::with_capacity(e_hist.len() + v.len());
-        e.extend(e_hist.iter().map(|&x| [x]));
-        let mut known: Vec<[f64; 1]> = out.iter().map(|&x| [x]).collect();
-        error_recursion(&self.epb, &mut e, &mut known);
-        for ((o, k), &vk) in out.iter_mut().zip(&known).zip(v) {
+        self.window_response_with(&input, out, &mut ResponseScratch::default());
+    }
+
+    /// [`Weights::window_response`] with reused buffers.
+    fn window_response_with(&self, w: &WindowInput, out: &mut Vec<f64>, s: &mut ResponseScratch) {
+        self.known_terms(w, out, &mut s.y);
+        let e = &mut s.e1;
+        e.clear();
+        e.extend(w.e_hist.iter().map(|&x| [x]));
+        let known = &mut s.k1;
+        known.clear();
+        known.extend(out.iter().map(|&x| [x]));
+        error_recursion(&self.epb, e, known);
+        for ((o, k), &vk) in out.iter_mut().zip(known.iter()).zip(w.v) {
             *o = vk + k[0];
         }
     }
@@ -288,13 +306,28 @@ impl Weights {
         out_a: &mut Vec<f64>,
         out_b: &mut Vec<f64>,
     ) {
+        self.window_response_pair_with(a, b, out_a, out_b, &mut ResponseScratch::default());
+    }
+
+    /// [`Weights::window_response_pair`] with reused buffers.
+    fn window_response_pair_with(
+        &self,
+        a: &WindowInput,
+        b: &WindowInput,
+        out_a: &mut Vec<f64>,
+        out_b: &mut Vec<f64>,
+        s: &mut ResponseScratch,
+    ) {
         assert_eq!(a.v.len(), b.v.len(), "windows of the same length");
-        self.known_terms(a, out_a);
-        self.known_terms(b, out_b);
-        let mut e: Vec<[f64; 2]> = Vec::with_capacity(a.e_hist.len() + a.v.len());
+        self.known_terms(a, out_a, &mut s.y);
+        self.known_terms(b, out_b, &mut s.y);
+        let e = &mut s.e2;
+        e.clear();
         e.extend(a.e_hist.iter().zip(b.e_hist).map(|(&x, &y)| [x, y]));
-        let mut known: Vec<[f64; 2]> = out_a.iter().zip(&*out_b).map(|(&x, &y)| [x, y]).collect();
-        error_recursion(&self.epb, &mut e, &mut known);
+        let known = &mut s.k2;
+        known.clear();
+        known.extend(out_a.iter().zip(&*out_b).map(|(&x, &y)| [x, y]));
+        error_recursion(&self.epb, e, known);
         for (k, s) in known.iter().enumerate() {
             out_a[k] = a.v[k] + s[0];
             out_b[k] = b.v[k] + s[1];
@@ -302,14 +335,14 @@ impl Weights {
     }
 
     /// The known part of ê over the window into `out`: the bias, ŷ_pb and reference terms
-    /// (a FIR filter: the whole window is known, so vectorisable passes).
-    fn known_terms(&self, w: &WindowInput, out: &mut Vec<f64>) {
+    /// (a FIR filter: the whole window is known, so vectorisable passes); `y` is scratch.
+    fn known_terms(&self, w: &WindowInput, out: &mut Vec<f64>, y: &mut Vec<f64>) {
         let q = self.ypb.len();
         debug_assert_eq!(w.ypb_hist.len(), q - 1);
         debug_assert_eq!(w.e_hist.len(), self.epb.len());
         let n = w.v.len();
         // ŷ over [−(q−1), n): history, then the window.
-        let mut y = Vec::with_capacity(q - 1 + n);
+        y.clear();
         y.extend_from_slice(w.ypb_hist);
         y.extend_from_slice(w.v);
         out.clear();
@@ -329,6 +362,31 @@ impl Weights {
             }
         }
     }
+}
+
+/// Buffers of the window responses, kept between batches.
+#[derive(Debug, Clone, Default)]
+struct ResponseScratch {
+    y: Vec<f64>,
+    e1: Vec<[f64; 1]>,
+    k1: Vec<[f64; 1]>,
+    e2: Vec<[f64; 2]>,
+    k2: Vec<[f64; 2]>,
+}
+
+/// Buffers of one batch's solve, kept between batches.
+#[derive(Debug, Clone, Default)]
+struct SolveScratch {
+    past: Vec<f64>,
+    free: Vec<f64>,
+    h: Vec<f64>,
+    r: Vec<f64>,
+    normal: Vec<f64>,
+    uh: Vec<f64>,
+    us: Vec<f64>,
+    pred: Vec<f64>,
+    zeros: Vec<f64>,
+    resp: ResponseScratch,
 }
 
 /// What [`Weights::window_response`] runs on (see there).
@@ -454,6 +512,8 @@ pub struct HybridFbf {
     /// G_pb filters of the reference features (state after the last applied sample).
     rf_filters: Option<[AxisFilter; REFERENCE_FEATURES]>,
     rf_cache: FeatureCache,
+    train_scratch: TrainScratch,
+    solve_scratch: SolveScratch,
     batches_trained: usize,
     trusted: bool,
     /// (hybrid, physics) squared prediction errors of recent batches, for the trust gate.
@@ -525,6 +585,8 @@ impl HybridFbf {
             ref_before: None,
             rf_filters: None,
             rf_cache: FeatureCache::default(),
+            train_scratch: TrainScratch::default(),
+            solve_scratch: SolveScratch::default(),
             batches_trained: 0,
             trusted: false,
             gate_history: Vec::new(),
@@ -682,10 +744,20 @@ impl HybridFbf {
                 let age_s = e.len() as f64 * self.h.basis.axis().ts_s();
                 self.ridge.forget((-age_s / self.cfg.memory_s).exp());
             }
-            let (g, b) = batch_sums(&ylag, &elag, rf, q, p, self.cfg.n_reference(), e.len());
-            self.ridge.add_sums(&g, &b, e.len() as u64);
-            if let Some(w) = self.ridge.solve() {
-                self.weights = Some(Weights::from_vector(&w, q, p));
+            let t = &mut self.train_scratch;
+            batch_sums_into(&ylag, &elag, rf, q, p, self.cfg.n_reference(), e.len(), t);
+            self.ridge.add_sums(&t.g, &t.b, e.len() as u64);
+            if self.ridge.solve_into(&mut t.factor, &mut t.w) {
+                match &mut self.weights {
+                    Some(w) => w.set_from_slice(&t.w),
+                    None => {
+                        self.weights = Some(Weights::from_vector(
+                            &DVector::from_column_slice(&t.w),
+                            q,
+                            p,
+                        ))
+                    }
+                }
             }
             self.batches_trained += 1;
         }
@@ -785,14 +857,14 @@ impl HybridFbf {
         );
         let rf = self.window_features(window_ref);
         let mut hybrid = self.use_hybrid();
+        let mut sc = std::mem::take(&mut self.solve_scratch);
         // Ψ̃_PC γ_P, for the hybrid solve and the standard one it is checked against.
-        let past = if hybrid {
-            self.h.past_effect()
-        } else {
-            Vec::new()
-        };
+        let mut past = std::mem::take(&mut sc.past);
+        if hybrid {
+            self.h.past_effect_into(&mut past);
+        }
         let gamma_h = if hybrid {
-            self.solve_hybrid(window_ref, &rf, &past, self.cfg.guarded)
+            self.solve_hybrid(window_ref, &rf, &past, self.cfg.guarded, &mut sc)
         } else {
             None
         };
@@ -806,7 +878,7 @@ impl HybridFbf {
             // caught here, before its command is applied: the batch is standard FBF and
             // the gate must re-earn trust.
             let gamma_s = self.h.solve_standard_given(window_ref, &past);
-            let (mut uh, mut us) = (Vec::with_capacity(np), Vec::with_capacity(np));
+            let (mut uh, mut us) = (std::mem::take(&mut sc.uh), std::mem::take(&mut sc.us));
             self.h.store(&gamma_h);
             self.h.batch_samples(&mut uh);
             self.h.store(&gamma_s);
@@ -816,6 +888,7 @@ impl HybridFbf {
                 .zip(&us)
                 .map(|(a, b)| (a - b).abs())
                 .fold(0.0, f64::max);
+            (sc.uh, sc.us) = (uh, us);
             if departure > SANITY_FACTOR * self.recent_error_mm + SANITY_MARGIN_MM {
                 self.fallbacks += 1;
                 self.trusted = false;
@@ -835,6 +908,8 @@ impl HybridFbf {
             }
             self.h.solve_standard(window_ref)
         };
+        sc.past = past;
+        self.solve_scratch = sc;
         self.h.store(&gamma_c);
         // ŷ_pb of the applied batch: the model's output for the applied command.
         let first = self.h.j == 0;
@@ -957,12 +1032,19 @@ impl HybridFbf {
         let sq_phys: f64 = e.iter().map(|x| x * x).sum();
         // (Only the trust gate needs it: a fixed warm-up skips this pass.)
         let gated = matches!(self.cfg.gate, Gate::Trust { .. });
+        let sc = &mut self.solve_scratch;
         let sq_hyb = self.weights.as_ref().filter(|_| gated).map(|w| {
-            let mut pred = Vec::with_capacity(ypb.len());
-            w.window_response(&ypb, &self.ypb_tail, &self.e_tail, &rf, true, &mut pred);
+            let input = WindowInput {
+                v: &ypb,
+                ypb_hist: &self.ypb_tail,
+                e_hist: &self.e_tail,
+                ref_features: &rf,
+                affine: true,
+            };
+            w.window_response_with(&input, &mut sc.pred, &mut sc.resp);
             measured
                 .iter()
-                .zip(&pred)
+                .zip(&sc.pred)
                 .map(|(y, yh)| (y - yh).powi(2))
                 .sum::<f64>()
         });
@@ -999,9 +1081,9 @@ impl HybridFbf {
         rf: &[f64],
         past: &[f64],
         guarded: bool,
+        sc: &mut SolveScratch,
     ) -> Option<DVector<f64>> {
         let w = self.weights.as_ref().expect("trained");
-        let nw = window_ref.len();
         // Two responses, in one pass: `free`, the unalterable part and the past's effect
         // (ŷ_h with γ_C = 0, Eq. 24 without the γ_C term: the recursion on
         // ŷ_P = Ψ̃_PC γ_P = `past` with the measured histories), and `h`, for L_dd,a Ψ̃_C:
@@ -1009,9 +1091,12 @@ impl HybridFbf {
         // operators are causal and time-invariant).
         let psi = self.h.basis.psi_tilde();
         let col0 = psi.column(0);
-        let (zeros_y, zeros_e) = (vec![0.0; self.cfg.q - 1], vec![0.0; self.cfg.p]);
-        let (mut free, mut h) = (Vec::with_capacity(nw), Vec::with_capacity(nw));
-        w.window_response_pair(
+        let mut zeros = std::mem::take(&mut sc.zeros);
+        zeros.clear();
+        zeros.resize(self.cfg.p.max(self.cfg.q), 0.0);
+        let (zeros_y, zeros_e) = (&zeros[..self.cfg.q - 1], &zeros[..self.cfg.p]);
+        let (mut free, mut h) = (std::mem::take(&mut sc.free), std::mem::take(&mut sc.h));
+        w.window_response_pair_with(
             &WindowInput {
                 v: past,
                 ypb_hist: &self.ypb_tail,
@@ -1021,30 +1106,35 @@ impl HybridFbf {
             },
             &WindowInput {
                 v: col0.as_slice(),
-                ypb_hist: &zeros_y,
-                e_hist: &zeros_e,
+                ypb_hist: zeros_y,
+                e_hist: zeros_e,
                 ref_features: &[],
                 affine: false,
             },
             &mut free,
             &mut h,
+            &mut sc.resp,
         );
-        let r: Vec<f64> = window_ref.iter().zip(&free).map(|(y, f)| y - f).collect();
+        let r = &mut sc.r;
+        r.clear();
+        r.extend(window_ref.iter().zip(&free).map(|(y, f)| y - f));
         let (mut diff, mut norm) = (0.0, 0.0);
         for (a, b) in h.iter().zip(&col0) {
             diff += (a - b) * (a - b);
             norm += b * b;
         }
         let within = diff <= GAIN_TOLERANCE * GAIN_TOLERANCE * norm; // false for NaN too
-        if guarded && !within {
-            return None;
-        }
-        Some(solve_shifted(
-            &h,
-            self.h.basis.config().knot_spacing,
-            psi.ncols(),
-            &r,
-        ))
+        let gamma = (within || !guarded).then(|| {
+            solve_shifted_with(
+                &h,
+                self.h.basis.config().knot_spacing,
+                psi.ncols(),
+                r,
+                &mut sc.normal,
+            )
+        });
+        (sc.free, sc.h, sc.zeros) = (free, h, zeros);
+        gamma
     }
 
     /// Shapes a whole reference against a plant: `plant` receives each batch command and
@@ -1071,7 +1161,9 @@ impl HybridFbf {
 /// Σφφᵀ and Σφ·e_pb over one batch of `n` samples for φ(k) = [1, Y[k..k+q], E[k..k+p],
 /// R[k]] and target E[k+p], where `ylag` holds ŷ_pb from q − 1 samples before the batch,
 /// `elag` e_pb from p samples before it, and `rf` the n × n_r reference features.
-/// The lag blocks are [`lagged_products`]; only the reference features are summed directly.
+/// The lag blocks are [`lagged_products_into`]; only the reference features are summed
+/// directly.
+#[cfg(test)]
 fn batch_sums(
     ylag: &[f64],
     elag: &[f64],
@@ -1081,37 +1173,88 @@ fn batch_sums(
     n_r: usize,
     n: usize,
 ) -> (DMatrix<f64>, DVector<f64>) {
+    let mut s = TrainScratch::default();
+    batch_sums_into(ylag, elag, rf, q, p, n_r, n, &mut s);
+    (s.g, s.b)
+}
+
+/// Buffers of one batch's training, kept between batches.
+#[derive(Debug, Clone, Default)]
+struct TrainScratch {
+    yy: Vec<f64>,
+    ye: Vec<f64>,
+    ee: Vec<f64>,
+    y1: Vec<f64>,
+    e1: Vec<f64>,
+    ones: Vec<f64>,
+    phi: Vec<f64>,
+    /// The batch's Σφφᵀ and Σφ·e_pb.
+    g: DMatrix<f64>,
+    b: DVector<f64>,
+    /// The ridge solve's factor and weights.
+    factor: Vec<f64>,
+    w: Vec<f64>,
+}
+
+/// [`batch_sums`] into `s.g` and `s.b` (the other buffers of `s` are scratch).
+#[allow(clippy::too_many_arguments)]
+fn batch_sums_into(
+    ylag: &[f64],
+    elag: &[f64],
+    rf: &[f64],
+    q: usize,
+    p: usize,
+    n_r: usize,
+    n: usize,
+    s: &mut TrainScratch,
+) {
     let dim = 1 + q + p + n_r;
     let (oy, oe, or) = (1, 1 + q, 1 + q + p);
-    let ones = vec![1.0; n + p + q];
-    let yy = lagged_products(ylag, ylag, q, q, n);
-    let ye = lagged_products(ylag, elag, q, p + 1, n);
-    let ee = lagged_products(elag, elag, p, p + 1, n);
-    let y1 = lagged_products(ylag, &ones, q, 1, n);
-    let e1 = lagged_products(elag, &ones, p + 1, 1, n);
-    let mut g = DMatrix::zeros(dim, dim);
-    let mut b = DVector::zeros(dim);
+    let lagged = |buf: &mut Vec<f64>, a: &[f64], b: &[f64], na: usize, nb: usize| {
+        buf.clear();
+        buf.resize(na * nb, 0.0);
+        lagged_products_into(a, b, na, nb, n, buf);
+    };
+    s.ones.clear();
+    s.ones.resize(n + p + q, 1.0);
+    lagged(&mut s.yy, ylag, ylag, q, q);
+    lagged(&mut s.ye, ylag, elag, q, p + 1);
+    lagged(&mut s.ee, elag, elag, p, p + 1);
+    lagged(&mut s.y1, ylag, &s.ones, q, 1);
+    lagged(&mut s.e1, elag, &s.ones, p + 1, 1);
+    let (yy, ye, ee, y1, e1) = (&s.yy, &s.ye, &s.ee, &s.y1, &s.e1);
+    let (ny, ne) = (q, p + 1); // row lengths of the row-major blocks
+    if s.g.shape() != (dim, dim) {
+        s.g = DMatrix::zeros(dim, dim);
+        s.b = DVector::zeros(dim);
+    } else {
+        s.g.fill(0.0);
+        s.b.fill(0.0);
+    }
+    let (g, b) = (&mut s.g, &mut s.b);
     g[(0, 0)] = n as f64;
-    b[0] = e1[(p, 0)];
+    b[0] = e1[p];
     for i in 0..q {
-        g[(oy + i, 0)] = y1[(i, 0)];
-        b[oy + i] = ye[(i, p)];
+        g[(oy + i, 0)] = y1[i];
+        b[oy + i] = ye[i * ne + p];
         for j in 0..q {
-            g[(oy + i, oy + j)] = yy[(i, j)];
+            g[(oy + i, oy + j)] = yy[i * ny + j];
         }
     }
     for l in 0..p {
-        g[(oe + l, 0)] = e1[(l, 0)];
-        b[oe + l] = ee[(l, p)];
+        g[(oe + l, 0)] = e1[l];
+        b[oe + l] = ee[l * ne + p];
         for i in 0..q {
-            g[(oe + l, oy + i)] = ye[(i, l)];
+            g[(oe + l, oy + i)] = ye[i * ne + l];
         }
         for m in 0..p {
-            g[(oe + l, oe + m)] = ee[(l, m)];
+            g[(oe + l, oe + m)] = ee[l * ne + m];
         }
     }
     // Reference features: direct sums against every other feature and the target.
-    let mut phi = vec![0.0; dim];
+    let phi = &mut s.phi;
+    phi.clear();
+    phi.resize(dim, 0.0);
     for k in 0..n {
         if n_r == 0 {
             break;
@@ -1134,7 +1277,6 @@ fn batch_sums(
             g[(j, i)] = g[(i, j)];
         }
     }
-    (g, b)
 }
 
 /// Least squares min ‖r − M γ‖ where column c of M (n × m) is `h` delayed by c·κ.
@@ -1144,10 +1286,22 @@ fn batch_sums(
 /// of O(m²·n); then Cholesky (no inverse). Falls back to QR of M when MᵀM is not
 /// numerically positive definite.
 pub fn solve_shifted(h: &[f64], kappa: usize, m: usize, r: &[f64]) -> DVector<f64> {
+    solve_shifted_with(h, kappa, m, r, &mut Vec::new())
+}
+
+/// [`solve_shifted`] with `a` as the buffer of the normal matrix.
+fn solve_shifted_with(
+    h: &[f64],
+    kappa: usize,
+    m: usize,
+    r: &[f64],
+    a: &mut Vec<f64>,
+) -> DVector<f64> {
     use crate::num::spd::dot;
     let n = h.len();
     // MᵀM row-major (solve_spd_in_place reads the lower triangle).
-    let mut a = vec![0.0; m * m];
+    a.clear();
+    a.resize(m * m, 0.0);
     for d in 0..m {
         let lag = d * kappa;
         if lag >= n {
@@ -1177,7 +1331,7 @@ pub fn solve_shifted(h: &[f64], kappa: usize, m: usize, r: &[f64]) -> DVector<f6
             }
         })
         .collect();
-    if solve_spd_in_place(&mut a, &mut x) {
+    if solve_spd_in_place(a, &mut x) {
         DVector::from_vec(x)
     } else {
         let mm = DMatrix::from_fn(n, m, |k, c| {

@@ -43,10 +43,18 @@ impl LeastSquares {
         match self {
             LeastSquares::Qr { q, r } => {
                 let b = b.as_slice();
-                let qtb = DVector::from_iterator(
-                    q.ncols(),
-                    q.column_iter().map(|c| super::spd::dot(c.as_slice(), b)),
-                );
+                let (rows, cols) = q.shape();
+                let col = |c: usize| &q.as_slice()[c * rows..(c + 1) * rows];
+                let mut qtb = DVector::zeros(cols);
+                let mut c = 0;
+                while c + 4 <= cols {
+                    let d = super::spd::dot4([col(c), col(c + 1), col(c + 2), col(c + 3)], b);
+                    qtb.as_mut_slice()[c..c + 4].copy_from_slice(&d);
+                    c += 4;
+                }
+                for c in c..cols {
+                    qtb[c] = super::spd::dot(col(c), b);
+                }
                 r.solve_upper_triangular(&qtb)
                     .expect("R has a non-zero diagonal")
             }

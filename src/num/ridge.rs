@@ -101,16 +101,27 @@ impl RecursiveRidge {
 
     /// The ridge weights: (Σφφᵀ + λI) w = Σφy by Cholesky.
     pub fn solve(&self) -> Option<DVector<f64>> {
+        let (mut a, mut w) = (Vec::new(), Vec::new());
+        self.solve_into(&mut a, &mut w)
+            .then(|| DVector::from_vec(w))
+    }
+
+    /// [`RecursiveRidge::solve`] into `w`, with `scratch` for the factorisation (both
+    /// resized; nothing is allocated once they have the size). `false` when the system is
+    /// not positive definite (`w` is then unspecified).
+    pub fn solve_into(&self, scratch: &mut Vec<f64>, w: &mut Vec<f64>) -> bool {
         let n = self.b.len();
-        let mut a = vec![0.0; n * n];
+        scratch.clear();
+        scratch.resize(n * n, 0.0);
         for i in 0..n {
             for j in 0..=i {
-                a[i * n + j] = self.a[(i, j)];
+                scratch[i * n + j] = self.a[(i, j)];
             }
-            a[i * n + i] += self.lambda;
+            scratch[i * n + i] += self.lambda;
         }
-        let mut w: Vec<f64> = self.b.iter().copied().collect();
-        super::spd::solve_spd_in_place(&mut a, &mut w).then(|| DVector::from_vec(w))
+        w.clear();
+        w.extend_from_slice(self.b.as_slice());
+        super::spd::solve_spd_in_place(scratch, w)
     }
 }
 
@@ -236,11 +247,19 @@ mod tests {
 /// Needs `a.len() ≥ n + na − 1` and `b.len() ≥ n + nb − 1`. The Gram matrix of features
 /// made of lags of a few signals (the hybrid model's, paper Eq. 4) is made of such blocks.
 pub fn lagged_products(a: &[f64], b: &[f64], na: usize, nb: usize, n: usize) -> DMatrix<f64> {
+    let mut s = vec![0.0; na * nb];
+    lagged_products_into(a, b, na, nb, n, &mut s);
+    DMatrix::from_row_slice(na, nb, &s)
+}
+
+/// [`lagged_products`] into `s`, row-major na × nb (the hybrid model's training fills
+/// reused buffers with it every batch).
+pub fn lagged_products_into(a: &[f64], b: &[f64], na: usize, nb: usize, n: usize, s: &mut [f64]) {
     assert!(
         a.len() + 1 >= n + na && b.len() + 1 >= n + nb,
         "sequences too short for the lags"
     );
-    let mut s = vec![0.0; na * nb]; // row-major
+    assert_eq!(s.len(), na * nb, "output size");
     if na > 0 && nb > 0 {
         for j in 0..nb {
             s[j] = super::spd::dot(&a[..n], &b[j..j + n]);
@@ -257,7 +276,6 @@ pub fn lagged_products(a: &[f64], b: &[f64], na: usize, nb: usize, n: usize) -> 
             }
         }
     }
-    DMatrix::from_row_slice(na, nb, &s)
 }
 
 impl RecursiveRidge {
