@@ -1188,6 +1188,8 @@ struct TrainScratch {
     e1: Vec<f64>,
     ones: Vec<f64>,
     phi: Vec<f64>,
+    /// The reference features' rows of the batch sums.
+    acc: Vec<f64>,
     /// The batch's Σφφᵀ and Σφ·e_pb.
     g: DMatrix<f64>,
     b: DVector<f64>,
@@ -1251,10 +1253,13 @@ fn batch_sums_into(
             g[(oe + l, oe + m)] = ee[l * ne + m];
         }
     }
-    // Reference features: direct sums against every other feature and the target.
-    let phi = &mut s.phi;
+    // Reference features: direct sums against every other feature and the target, row c
+    // (of the lower triangle) into acc[c·dim..] and acc[n_r·dim + c], contiguous.
+    let (phi, acc) = (&mut s.phi, &mut s.acc);
     phi.clear();
     phi.resize(dim, 0.0);
+    acc.clear();
+    acc.resize(n_r * dim + n_r, 0.0);
     for k in 0..n {
         if n_r == 0 {
             break;
@@ -1263,13 +1268,21 @@ fn batch_sums_into(
         phi[oy..oe].copy_from_slice(&ylag[k..k + q]);
         phi[oe..or].copy_from_slice(&elag[k..k + p]);
         phi[or..].copy_from_slice(&rf[k * n_r..(k + 1) * n_r]);
-        for c in 0..n_r {
+        let target = elag[k + p];
+        let (rows, rhs) = acc.split_at_mut(n_r * dim);
+        for (c, row) in rows.chunks_exact_mut(dim).enumerate() {
             let x = phi[or + c];
-            for a in 0..=or + c {
-                g[(or + c, a)] += x * phi[a];
+            for (r, f) in row[..=or + c].iter_mut().zip(&phi[..=or + c]) {
+                *r += x * f;
             }
-            b[or + c] += x * elag[k + p];
+            rhs[c] += x * target;
         }
+    }
+    for c in 0..n_r {
+        for a in 0..=or + c {
+            g[(or + c, a)] = acc[c * dim + a];
+        }
+        b[or + c] = acc[n_r * dim + c];
     }
     // Mirror the lower triangle (the ridge reads the lower one; keep it symmetric anyway).
     for i in 0..dim {
