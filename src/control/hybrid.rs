@@ -412,6 +412,56 @@ pub struct WindowInput<'a> {
 /// whatever `L`.
 #[inline(always)]
 fn error_recursion<const L: usize>(we: &[f64], e: &mut Vec<[f64; L]>, known: &mut [[f64; L]]) {
+    // The improved controller's p = 10 and the paper's p = 50 with the lag count fixed at
+    // compile time (the loops unroll, the history is a fixed-size array): the same
+    // arithmetic in the same order (test), 4 % of a whole hybrid job on benchy-arcs.
+    match we.len() {
+        10 => error_recursion_fixed::<L, 10>(we, e, known),
+        50 => error_recursion_fixed::<L, 50>(we, e, known),
+        _ => error_recursion_any(we, e, known),
+    }
+}
+
+#[inline(always)]
+fn error_recursion_fixed<const L: usize, const P: usize>(
+    we: &[f64],
+    e: &mut Vec<[f64; L]>,
+    known: &mut [[f64; L]],
+) {
+    let we: &[f64; P] = we.try_into().expect("P weights");
+    let newest = we[P - 1];
+    let chunks = (P - 1) / 4;
+    let base = e.len() - P;
+    e.reserve(known.len());
+    for (t, kn) in known.iter_mut().enumerate() {
+        let hist: &[[f64; L]; P] = e[base + t..base + t + P].try_into().expect("P values");
+        let mut acc = [[0.0f64; L]; 4];
+        for c in 0..chunks {
+            for j in 0..4 {
+                for l in 0..L {
+                    acc[j][l] += we[4 * c + j] * hist[4 * c + j][l];
+                }
+            }
+        }
+        let mut tail = [0.0f64; L];
+        for i in 4 * chunks..P - 1 {
+            for l in 0..L {
+                tail[l] += we[i] * hist[i][l];
+            }
+        }
+        let last = hist[P - 1];
+        let mut s = [0.0f64; L];
+        for l in 0..L {
+            let o = (acc[0][l] + acc[1][l]) + (acc[2][l] + acc[3][l]) + tail[l];
+            s[l] = (kn[l] + o) + newest * last[l];
+        }
+        e.push(s);
+        *kn = s;
+    }
+}
+
+#[inline(always)]
+fn error_recursion_any<const L: usize>(we: &[f64], e: &mut Vec<[f64; L]>, known: &mut [[f64; L]]) {
     let p = we.len();
     let (older, newest) = we.split_at(p - 1);
     let newest = newest[0];
@@ -1597,6 +1647,27 @@ mod tests {
         let bits = |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
         assert_eq!(bits(&pa), bits(&sa));
         assert_eq!(bits(&pb), bits(&sb));
+    }
+
+    #[test]
+    fn fixed_lag_error_recursions_equal_the_general_one_bit_for_bit() {
+        for p in [10usize, 50, 7] {
+            let we: Vec<f64> = (0..p)
+                .map(|i| 0.9 / p as f64 * (1.0 + (i as f64).sin()))
+                .collect();
+            let hist: Vec<[f64; 2]> = (0..p)
+                .map(|i| [(i as f64 * 0.3).cos(), 1e-3 * i as f64])
+                .collect();
+            let known0: Vec<[f64; 2]> = (0..200).map(|k| [(k as f64 * 0.05).sin(), 0.01]).collect();
+            let (mut e1, mut k1) = (hist.clone(), known0.clone());
+            error_recursion(&we, &mut e1, &mut k1);
+            let (mut e2, mut k2) = (hist.clone(), known0.clone());
+            error_recursion_any(&we, &mut e2, &mut k2);
+            let bits = |v: &[[f64; 2]]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&k1), bits(&k2), "p = {p}");
+            assert_eq!(bits(&e1), bits(&e2), "p = {p}");
+            assert!(k1.iter().all(|x| x[0].is_finite()) && k1[199][0] != known0[199][0]);
+        }
     }
 
     #[test]
