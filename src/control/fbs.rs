@@ -280,11 +280,16 @@ impl Horizon {
         let sf = &self.basis.straddle_filtered;
         let first = self.first_current();
         let nw = self.basis.config.window;
+        // The three state columns in one pass, added in the order successive axpys would.
+        let [x0, x1, x2] = [st.y_mm, st.v_mm_s, st.u_mm];
+        let (o0, o1, o2) = (o.column(0), o.column(1), o.column(2));
+        let (o0, o1, o2) = (
+            &o0.as_slice()[..nw],
+            &o1.as_slice()[..nw],
+            &o2.as_slice()[..nw],
+        );
         out.clear();
-        out.resize(nw, 0.0);
-        for (c, x) in [st.y_mm, st.v_mm_s, st.u_mm].into_iter().enumerate() {
-            axpy(out, x, o.column(c).as_slice());
-        }
+        out.extend((0..nw).map(|k| 0.0 + x0 * o0[k] + x1 * o1[k] + x2 * o2[k]));
         for m in 1..=self.basis.config.degree.min(first) {
             axpy(
                 out,

@@ -345,11 +345,21 @@ impl Weights {
         y.clear();
         y.extend_from_slice(w.ypb_hist);
         y.extend_from_slice(w.v);
+        let init = if w.affine { self.bias } else { 0.0 };
         out.clear();
-        out.resize(n, if w.affine { self.bias } else { 0.0 });
-        for (i, &wy) in self.ypb.iter().enumerate() {
-            for (kn, yv) in out.iter_mut().zip(&y[i..i + n]) {
-                *kn += wy * yv;
+        if let &[w0, w1, w2, w3] = self.ypb.as_slice() {
+            // q = 4 (both controllers): the four lags in one pass, added in the order of
+            // the general loop below.
+            let y = &y[..n + 3];
+            out.extend(
+                (0..n).map(|k| init + w0 * y[k] + w1 * y[k + 1] + w2 * y[k + 2] + w3 * y[k + 3]),
+            );
+        } else {
+            out.resize(n, init);
+            for (i, &wy) in self.ypb.iter().enumerate() {
+                for (kn, yv) in out.iter_mut().zip(&y[i..i + n]) {
+                    *kn += wy * yv;
+                }
             }
         }
         if w.affine && !self.reference.is_empty() {
