@@ -68,6 +68,7 @@ fn main() {
             },
             guarded: env("GUARDED", if base.guarded { 1.0 } else { 0.0 }) > 0.0,
             memory_s: env("MEMORY_S", base.memory_s),
+            refresh_batches: env("REFRESH", base.refresh_batches as f64) as usize,
         };
         let std_run = run_axis(
             &r,

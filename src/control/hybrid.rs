@@ -41,7 +41,7 @@ use nalgebra::{DMatrix, DVector};
 use super::fbs::{run_receding, FbfBasis, FbfConfig, Horizon};
 use crate::model::AxisFilter;
 use crate::num::ridge::lagged_products_into;
-use crate::num::spd::solve_spd_in_place;
+use crate::num::spd::{factor_spd_in_place, solve_factored, solve_spd_in_place};
 use crate::num::{LeastSquares, RecursiveRidge};
 
 /// Which features the data-driven model uses.
@@ -93,6 +93,12 @@ pub struct HybridConfig {
     /// (exponential forgetting of the ridge's normal equations). `f64::INFINITY` keeps
     /// everything, as the paper's estimator (Eq. 27) does. See [`IMPROVED_MEMORY_S`].
     pub memory_s: f64,
+    /// Once the ridge holds [`FULL_RATE_DATA_S`] of data, the weights are solved every
+    /// this many trained batches (the training sums take every batch): 1 is the paper's
+    /// estimator. Between solves the weights — and so the basis response of the window
+    /// solve and its factorisation, which depend on nothing else — stay as they are. See
+    /// [`IMPROVED_REFRESH_BATCHES`].
+    pub refresh_batches: usize,
 }
 
 /// The improved controller's memory (s). With the paper's infinite memory the estimate
@@ -107,6 +113,19 @@ pub struct HybridConfig {
 /// that as they were (10 minutes cost the 36-minute Klipper sample 20 % of its x RMS).
 pub const IMPROVED_MEMORY_S: f64 = 1800.0;
 
+/// How often the improved controller solves its ridge weights (trained batches of
+/// N_p = 20 samples) once it holds [`FULL_RATE_DATA_S`] of data. Solving them every batch
+/// (the paper) costs the ridge's Cholesky and, in the next window solve, the basis
+/// response, its normal matrix and that matrix's Cholesky — each batch; a new batch is
+/// then at most 20 ms in 60 s (3e-4) of the data, and the weights hardly move between
+/// solves. See docs/CONTROL.md ("Weight refresh") for the measured cost in accuracy.
+pub const IMPROVED_REFRESH_BATCHES: usize = 5;
+
+/// Until the ridge holds this much data (s of samples, down-weighted by the memory), the
+/// weights are solved every batch: early on each batch moves them a lot (solving every
+/// 5th batch from the start cost the paper's staircase 11 points of its error reduction).
+pub const FULL_RATE_DATA_S: f64 = 60.0;
+
 impl HybridConfig {
     /// The paper's controller (Section IV): q = 4, p = 50, 5 warm-up batches; λ (not given
     /// in the paper) 1e-6 mm², see docs/CONTROL.md for the sensitivity. Use with
@@ -120,6 +139,7 @@ impl HybridConfig {
             gate: Gate::Warmup(5),
             guarded: false,
             memory_s: f64::INFINITY,
+            refresh_batches: 1,
         }
     }
 
@@ -137,6 +157,7 @@ impl HybridConfig {
             },
             guarded: true,
             memory_s: IMPROVED_MEMORY_S,
+            refresh_batches: IMPROVED_REFRESH_BATCHES,
         }
     }
 
@@ -384,14 +405,28 @@ struct ResponseScratch {
     k2: Vec<[f64; 2]>,
 }
 
+/// What the window solve takes from the weights alone: the basis response h (L_dd,a
+/// applied to the first current column), whether it passes the gain check, and the
+/// Cholesky factor of the shifted normal matrix MᵀM made from it.
+#[derive(Debug, Clone, Default)]
+struct BasisSolve {
+    /// The weight solve these were made for (none yet).
+    version: Option<u64>,
+    h: Vec<f64>,
+    within: bool,
+    /// Whether MᵀM was numerically positive definite (else the solve is QR of M).
+    factored: bool,
+    factor: Vec<f64>,
+    inv: Vec<f64>,
+}
+
 /// Buffers of one batch's solve, kept between batches.
 #[derive(Debug, Clone, Default)]
 struct SolveScratch {
     past: Vec<f64>,
     free: Vec<f64>,
-    h: Vec<f64>,
+    basis: BasisSolve,
     r: Vec<f64>,
-    normal: Vec<f64>,
     uh: Vec<f64>,
     us: Vec<f64>,
     pred: Vec<f64>,
@@ -574,6 +609,10 @@ pub struct HybridFbf {
     rf_cache: FeatureCache,
     train_scratch: TrainScratch,
     solve_scratch: SolveScratch,
+    /// Counts the weight solves (what the cached basis solve was made for).
+    weights_version: u64,
+    /// Data in the ridge (s of samples, down-weighted like the sums).
+    data_s: f64,
     batches_trained: usize,
     trusted: bool,
     /// (hybrid, physics) squared prediction errors of recent batches, for the trust gate.
@@ -647,6 +686,8 @@ impl HybridFbf {
             rf_cache: FeatureCache::default(),
             train_scratch: TrainScratch::default(),
             solve_scratch: SolveScratch::default(),
+            weights_version: 0,
+            data_s: 0.0,
             batches_trained: 0,
             trusted: false,
             gate_history: Vec::new(),
@@ -799,15 +840,23 @@ impl HybridFbf {
         let mut elag = std::mem::take(e_tail);
         elag.extend_from_slice(e);
         if learn {
+            let batch_s = e.len() as f64 * self.h.basis.axis().ts_s();
             if self.cfg.memory_s.is_finite() {
                 // Exponential forgetting: the data so far lose e^(−n Ts / memory).
-                let age_s = e.len() as f64 * self.h.basis.axis().ts_s();
-                self.ridge.forget((-age_s / self.cfg.memory_s).exp());
+                let rho = (-batch_s / self.cfg.memory_s).exp();
+                self.ridge.forget(rho);
+                self.data_s *= rho;
             }
+            self.data_s += batch_s;
             let t = &mut self.train_scratch;
             batch_sums_into(&ylag, &elag, rf, q, p, self.cfg.n_reference(), e.len(), t);
             self.ridge.add_sums(&t.g, &t.b, e.len() as u64);
-            if self.ridge.solve_into(&mut t.factor, &mut t.w) {
+            self.batches_trained += 1;
+            let due = self.weights.is_none()
+                || self.data_s < FULL_RATE_DATA_S
+                || self.batches_trained % self.cfg.refresh_batches.max(1) == 0;
+            if due && self.ridge.solve_into(&mut t.factor, &mut t.w) {
+                self.weights_version += 1;
                 match &mut self.weights {
                     Some(w) => w.set_from_slice(&t.w),
                     None => {
@@ -819,7 +868,6 @@ impl HybridFbf {
                     }
                 }
             }
-            self.batches_trained += 1;
         }
         ylag.drain(..ylag.len() - (q - 1));
         elag.drain(..elag.len() - p);
@@ -1149,51 +1197,66 @@ impl HybridFbf {
         // ŷ_P = Ψ̃_PC γ_P = `past` with the measured histories), and `h`, for L_dd,a Ψ̃_C:
         // column c is the response to the first current column delayed by c·κ (both
         // operators are causal and time-invariant).
+        // `h`, the normal matrix made from it and its factor depend on the weights only:
+        // they are kept until the weights are solved again.
         let psi = self.h.basis.psi_tilde();
         let col0 = psi.column(0);
-        let mut zeros = std::mem::take(&mut sc.zeros);
-        zeros.clear();
-        zeros.resize(self.cfg.p.max(self.cfg.q), 0.0);
-        let (zeros_y, zeros_e) = (&zeros[..self.cfg.q - 1], &zeros[..self.cfg.p]);
-        let (mut free, mut h) = (std::mem::take(&mut sc.free), std::mem::take(&mut sc.h));
-        w.window_response_pair_with(
-            &WindowInput {
-                v: past,
-                ypb_hist: &self.ypb_tail,
-                e_hist: &self.e_tail,
-                ref_features: rf,
-                affine: true,
-            },
-            &WindowInput {
-                v: col0.as_slice(),
-                ypb_hist: zeros_y,
-                e_hist: zeros_e,
-                ref_features: &[],
-                affine: false,
-            },
-            &mut free,
-            &mut h,
-            &mut sc.resp,
-        );
+        let (kappa, m) = (self.h.basis.config().knot_spacing, psi.ncols());
+        let free_input = WindowInput {
+            v: past,
+            ypb_hist: &self.ypb_tail,
+            e_hist: &self.e_tail,
+            ref_features: rf,
+            affine: true,
+        };
+        let mut free = std::mem::take(&mut sc.free);
+        let mut basis = std::mem::take(&mut sc.basis);
+        if basis.version == Some(self.weights_version) {
+            // One lane of the pair: the same arithmetic (Weights::window_response_pair).
+            w.window_response_with(&free_input, &mut free, &mut sc.resp);
+        } else {
+            let mut zeros = std::mem::take(&mut sc.zeros);
+            zeros.clear();
+            zeros.resize(self.cfg.p.max(self.cfg.q), 0.0);
+            w.window_response_pair_with(
+                &free_input,
+                &WindowInput {
+                    v: col0.as_slice(),
+                    ypb_hist: &zeros[..self.cfg.q - 1],
+                    e_hist: &zeros[..self.cfg.p],
+                    ref_features: &[],
+                    affine: false,
+                },
+                &mut free,
+                &mut basis.h,
+                &mut sc.resp,
+            );
+            sc.zeros = zeros;
+            let (mut diff, mut norm) = (0.0, 0.0);
+            for (a, b) in basis.h.iter().zip(&col0) {
+                diff += (a - b) * (a - b);
+                norm += b * b;
+            }
+            basis.within = diff <= GAIN_TOLERANCE * GAIN_TOLERANCE * norm; // false for NaN too
+            shifted_normal_matrix(&basis.h, kappa, m, &mut basis.factor);
+            basis.inv.clear();
+            basis.inv.resize(m, 0.0);
+            basis.factored = factor_spd_in_place(&mut basis.factor, &mut basis.inv);
+            basis.version = Some(self.weights_version);
+        }
         let r = &mut sc.r;
         r.clear();
         r.extend(window_ref.iter().zip(&free).map(|(y, f)| y - f));
-        let (mut diff, mut norm) = (0.0, 0.0);
-        for (a, b) in h.iter().zip(&col0) {
-            diff += (a - b) * (a - b);
-            norm += b * b;
-        }
-        let within = diff <= GAIN_TOLERANCE * GAIN_TOLERANCE * norm; // false for NaN too
-        let gamma = (within || !guarded).then(|| {
-            solve_shifted_with(
-                &h,
-                self.h.basis.config().knot_spacing,
-                psi.ncols(),
-                r,
-                &mut sc.normal,
-            )
+        let gamma = (basis.within || !guarded).then(|| {
+            let mut x = shifted_rhs(&basis.h, kappa, m, r);
+            if basis.factored {
+                solve_factored(&basis.factor, &basis.inv, &mut x);
+                DVector::from_vec(x)
+            } else {
+                shifted_by_qr(&basis.h, kappa, m, r)
+            }
         });
-        (sc.free, sc.h, sc.zeros) = (free, h, zeros);
+        (sc.free, sc.basis) = (free, basis);
         gamma
     }
 
@@ -1370,9 +1433,19 @@ fn solve_shifted_with(
     r: &[f64],
     a: &mut Vec<f64>,
 ) -> DVector<f64> {
+    shifted_normal_matrix(h, kappa, m, a);
+    let mut x = shifted_rhs(h, kappa, m, r);
+    if solve_spd_in_place(a, &mut x) {
+        DVector::from_vec(x)
+    } else {
+        shifted_by_qr(h, kappa, m, r)
+    }
+}
+
+/// MᵀM of [`solve_shifted`] into `a`, row-major m × m (both triangles).
+fn shifted_normal_matrix(h: &[f64], kappa: usize, m: usize, a: &mut Vec<f64>) {
     use crate::num::spd::dot;
     let n = h.len();
-    // MᵀM row-major (solve_spd_in_place reads the lower triangle).
     a.clear();
     a.resize(m * m, 0.0);
     for d in 0..m {
@@ -1394,7 +1467,13 @@ fn solve_shifted_with(
             a[c * m + c + d] = acc;
         }
     }
-    let mut x: Vec<f64> = (0..m)
+}
+
+/// Mᵀr of [`solve_shifted`].
+fn shifted_rhs(h: &[f64], kappa: usize, m: usize, r: &[f64]) -> Vec<f64> {
+    use crate::num::spd::dot;
+    let n = h.len();
+    (0..m)
         .map(|c| {
             let lag = c * kappa;
             if lag >= n {
@@ -1403,19 +1482,20 @@ fn solve_shifted_with(
                 dot(&h[..n - lag], &r[lag..])
             }
         })
-        .collect();
-    if solve_spd_in_place(a, &mut x) {
-        DVector::from_vec(x)
-    } else {
-        let mm = DMatrix::from_fn(n, m, |k, c| {
-            if k >= c * kappa {
-                h[k - c * kappa]
-            } else {
-                0.0
-            }
-        });
-        LeastSquares::new(&mm).solve(&DVector::from_column_slice(r))
-    }
+        .collect()
+}
+
+/// [`solve_shifted`] by QR of M, for when MᵀM is not numerically positive definite.
+fn shifted_by_qr(h: &[f64], kappa: usize, m: usize, r: &[f64]) -> DVector<f64> {
+    let n = h.len();
+    let mm = DMatrix::from_fn(n, m, |k, c| {
+        if k >= c * kappa {
+            h[k - c * kappa]
+        } else {
+            0.0
+        }
+    });
+    LeastSquares::new(&mm).solve(&DVector::from_column_slice(r))
 }
 
 #[cfg(test)]
@@ -1657,6 +1737,71 @@ mod tests {
         let bits = |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
         assert_eq!(bits(&pa), bits(&sa));
         assert_eq!(bits(&pb), bits(&sb));
+    }
+
+    #[test]
+    fn weights_are_solved_every_batch_for_a_minute_then_every_fifth_and_the_kept_solve_equals_a_fresh_one(
+    ) {
+        use crate::model::{SimOptions, VirtualAxis};
+        use crate::profile::Profile;
+        let p = Profile::paper_profile();
+        let ts = p.sample_time_s;
+        let n = 70_000; // 70 s: the last 10 s past FULL_RATE_DATA_S
+        let r: Vec<f64> = (0..n)
+            .map(|k| {
+                let t = k as f64 * ts;
+                30.0 + (t / 0.5).min(1.0) * 10.0 * (2.0 * PI * 0.7 * t).sin()
+            })
+            .collect();
+        let cfg = HybridConfig::improved_fbf();
+        let basis = Arc::new(FbfBasis::new(&p.axes.x.model, ts, cfg));
+        let mut c = HybridFbf::new(basis, HybridConfig::improved());
+        let mut plant = VirtualAxis::new(&p.axes.x, ts, SimOptions::default()).unwrap();
+        let (mut out, mut y) = (Vec::new(), Vec::new());
+        let (mut solves_late, mut batches_late, mut compared) = (0u64, 0u64, 0usize);
+        let last = *r.last().unwrap();
+        for j in 0..n / cfg.batch {
+            let window: Vec<f64> = (0..cfg.window)
+                .map(|k| r.get(j * cfg.batch + k).copied().unwrap_or(last))
+                .collect();
+            // A copy that must rebuild the basis solve gives the same batch, bit for bit.
+            let mut fresh = c.clone();
+            fresh.solve_scratch.basis = BasisSolve::default();
+            let mut fresh_out = Vec::new();
+            fresh.next_batch(&window, &mut fresh_out);
+            let before = c.weights_version;
+            let reused = c.solve_scratch.basis.version == Some(before);
+            c.next_batch(&window, &mut out);
+            assert_eq!(
+                out.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                fresh_out.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                "batch {j}"
+            );
+            compared += usize::from(reused && c.use_hybrid());
+            y.clear();
+            if j == 0 {
+                y.push(plant.start(out[0]).unwrap());
+                plant.run_batch_into(&out[1..], &mut y);
+            } else {
+                plant.run_batch_into(&out, &mut y);
+            }
+            let data_before = c.data_s;
+            c.observe(&y);
+            let solved = c.weights_version - before;
+            if data_before + 1e-9 < FULL_RATE_DATA_S - 0.02 {
+                assert_eq!(solved, 1, "batch {j}: every batch in the first minute");
+            } else {
+                solves_late += solved;
+                batches_late += 1;
+            }
+        }
+        assert!(batches_late > 400, "{batches_late}");
+        let expected = batches_late / IMPROVED_REFRESH_BATCHES as u64;
+        assert!(
+            solves_late.abs_diff(expected) <= 1,
+            "{solves_late} solves in {batches_late} batches"
+        );
+        assert!(compared > 300, "kept solves compared: {compared}");
     }
 
     #[test]

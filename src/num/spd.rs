@@ -13,9 +13,6 @@
 /// unspecified, when A is not numerically positive definite.
 pub fn solve_spd_in_place(a: &mut [f64], b: &mut [f64]) -> bool {
     let n = b.len();
-    assert_eq!(a.len(), n * n, "A must be n × n");
-    // L by rows: L[i][j] = (A[i][j] − Σ_{k<j} L[i][k] L[j][k]) / L[j][j], with the
-    // reciprocals of the diagonal kept (a multiply instead of a divide per entry).
     let mut inv = [0.0f64; 64];
     let mut inv_heap = Vec::new();
     let inv: &mut [f64] = if n <= inv.len() {
@@ -24,6 +21,22 @@ pub fn solve_spd_in_place(a: &mut [f64], b: &mut [f64]) -> bool {
         inv_heap.resize(n, 0.0);
         &mut inv_heap
     };
+    if !factor_spd_in_place(a, inv) {
+        return false;
+    }
+    solve_factored(a, inv, b);
+    true
+}
+
+/// The Cholesky factor of SPD `a` (row-major n × n, lower triangle read) in place: L in
+/// the lower triangle and the reciprocals of its diagonal in `inv` (length n). `false`
+/// when A is not numerically positive definite. [`solve_factored`] then solves with it,
+/// as many times as needed.
+pub fn factor_spd_in_place(a: &mut [f64], inv: &mut [f64]) -> bool {
+    let n = inv.len();
+    assert_eq!(a.len(), n * n, "A must be n × n");
+    // L[i][j] = (A[i][j] − Σ_{k<j} L[i][k] L[j][k]) / L[j][j], with the
+    // reciprocals of the diagonal kept (a multiply instead of a divide per entry).
     // Column by column: once L[j][j] is known, every L[i][j] below it is an independent
     // inner product of two finished row prefixes (row by row, each entry waited for the
     // one before it: a chain of n²/2 dot-product latencies; this order computes the same
@@ -44,21 +57,27 @@ pub fn solve_spd_in_place(a: &mut [f64], b: &mut [f64]) -> bool {
             row_i[j] = (row_i[j] - s) * inv[j];
         }
     }
+    true
+}
+
+/// Solves L Lᵀ x = b in place with the factor of [`factor_spd_in_place`].
+pub fn solve_factored(l: &[f64], inv: &[f64], b: &mut [f64]) {
+    let n = inv.len();
+    assert_eq!(b.len(), n, "b must have n entries");
     // L y = b.
     for i in 0..n {
-        let s = dot(&a[i * n..i * n + i], &b[..i]);
+        let s = dot(&l[i * n..i * n + i], &b[..i]);
         b[i] = (b[i] - s) * inv[i];
     }
     // Lᵀ x = y, column-oriented: once x_i is known, remove it from the rows above.
     for i in (0..n).rev() {
         b[i] *= inv[i];
         let xi = b[i];
-        let row = &a[i * n..i * n + i];
-        for (bk, &l) in b[..i].iter_mut().zip(row) {
-            *bk -= l * xi;
+        let row = &l[i * n..i * n + i];
+        for (bk, &li) in b[..i].iter_mut().zip(row) {
+            *bk -= li * xi;
         }
     }
-    true
 }
 
 /// Σ x_k y_k over the common length, with four independent accumulators (vectorisable).
