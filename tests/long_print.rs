@@ -1,7 +1,7 @@
 //! Any print length: the 11-hour ArcWelder Benchy (Slic3r PE 1.33.3, tests/data/gcode,
 //! credited in SOURCES.md there) on the paper's printer, where the improved hybrid with the
 //! paper's infinite memory went 9.8 mm off the path 7 hours in and the whole file fell back
-//! to `fbs` (docs/CONTROL.md, "Any print length"). About 6 minutes on two cores, so it is
+//! to `fbs` (docs/CONTROL.md, "Any print length"). About 2 minutes on two cores, so it is
 //! not part of the default suite:
 //! `cargo test --release --test long_print -- --ignored`.
 
@@ -10,7 +10,7 @@ use std::path::Path;
 use assert_cmd::Command;
 
 #[test]
-#[ignore = "an 11-hour print: about 6 minutes; run with --ignored"]
+#[ignore = "an 11-hour print: about 2 minutes; run with --ignored"]
 fn an_eleven_hour_print_keeps_its_learnt_model_bounded() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let dir = tempfile::tempdir().unwrap();
