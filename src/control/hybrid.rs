@@ -494,15 +494,28 @@ fn error_recursion_fixed<const L: usize, const P: usize>(
                 tail[l] += we[i] * hist[i][l];
             }
         }
-        let last = hist[P - 1];
-        let mut s = [0.0f64; L];
-        for l in 0..L {
-            let o = (acc[0][l] + acc[1][l]) + (acc[2][l] + acc[3][l]) + tail[l];
-            s[l] = (kn[l] + o) + newest * last[l];
-        }
+        let s = recursion_step(&acc, &tail, kn, newest, &hist[P - 1]);
         e.push(s);
         *kn = s;
     }
+}
+
+/// ê(k) of one step of [`error_recursion`] from its four partial sums, the tail and the
+/// newest term.
+#[inline(always)]
+fn recursion_step<const L: usize>(
+    acc: &[[f64; L]; 4],
+    tail: &[f64; L],
+    known: &[f64; L],
+    newest: f64,
+    last: &[f64; L],
+) -> [f64; L] {
+    let mut s = [0.0f64; L];
+    for l in 0..L {
+        let o = (acc[0][l] + acc[1][l]) + (acc[2][l] + acc[3][l]) + tail[l];
+        s[l] = (known[l] + o) + newest * last[l];
+    }
+    s
 }
 
 #[inline(always)]
@@ -528,12 +541,7 @@ fn error_recursion_any<const L: usize>(we: &[f64], e: &mut Vec<[f64; L]>, known:
                 tail[l] += w * h[l];
             }
         }
-        let last = e[k + p - 1];
-        let mut s = [0.0f64; L];
-        for l in 0..L {
-            let o = (acc[0][l] + acc[1][l]) + (acc[2][l] + acc[3][l]) + tail[l];
-            s[l] = (kn[l] + o) + newest * last[l];
-        }
+        let s = recursion_step(&acc, &tail, kn, newest, &e[k + p - 1]);
         e.push(s);
         *kn = s;
     }
@@ -1281,26 +1289,6 @@ impl HybridFbf {
     }
 }
 
-/// Σφφᵀ and Σφ·e_pb over one batch of `n` samples for φ(k) = [1, Y[k..k+q], E[k..k+p],
-/// R[k]] and target E[k+p], where `ylag` holds ŷ_pb from q − 1 samples before the batch,
-/// `elag` e_pb from p samples before it, and `rf` the n × n_r reference features.
-/// The lag blocks are [`lagged_products_into`]; only the reference features are summed
-/// directly.
-#[cfg(test)]
-fn batch_sums(
-    ylag: &[f64],
-    elag: &[f64],
-    rf: &[f64],
-    q: usize,
-    p: usize,
-    n_r: usize,
-    n: usize,
-) -> (DMatrix<f64>, DVector<f64>) {
-    let mut s = TrainScratch::default();
-    batch_sums_into(ylag, elag, rf, q, p, n_r, n, &mut s);
-    (s.g, s.b)
-}
-
 /// Buffers of one batch's training, kept between batches.
 #[derive(Debug, Clone, Default)]
 struct TrainScratch {
@@ -1321,7 +1309,11 @@ struct TrainScratch {
     w: Vec<f64>,
 }
 
-/// [`batch_sums`] into `s.g` and `s.b` (the other buffers of `s` are scratch).
+/// Σφφᵀ and Σφ·e_pb over one batch of `n` samples for φ(k) = [1, Y[k..k+q], E[k..k+p],
+/// R[k]] and target E[k+p], into `s.g` and `s.b` (the other buffers of `s` are scratch),
+/// where `ylag` holds ŷ_pb from q − 1 samples before the batch, `elag` e_pb from p samples
+/// before it, and `rf` the n × n_r reference features. The lag blocks are
+/// [`lagged_products_into`]; only the reference features are summed directly.
 #[allow(clippy::too_many_arguments)]
 fn batch_sums_into(
     ylag: &[f64],
@@ -1560,7 +1552,9 @@ mod tests {
             .collect();
         let elag: Vec<f64> = (0..p + n).map(|k| 0.01 * (k as f64 * 0.5).cos()).collect();
         let rf: Vec<f64> = (0..n * n_r).map(|k| (k as f64 * 0.11).sin()).collect();
-        let (g, b) = batch_sums(&ylag, &elag, &rf, q, p, n_r, n);
+        let mut sums = TrainScratch::default();
+        batch_sums_into(&ylag, &elag, &rf, q, p, n_r, n, &mut sums);
+        let (g, b) = (sums.g, sums.b);
         let dim = 1 + q + p + n_r;
         let mut gd = DMatrix::zeros(dim, dim);
         let mut bd = DVector::zeros(dim);
