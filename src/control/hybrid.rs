@@ -1412,22 +1412,13 @@ fn batch_sums_into(
 /// The normal matrix entries are lagged correlations of `h` truncated at the window end,
 /// (MᵀM)[a][b] = Σ_{t=0}^{n−1−bκ} h(t)·h(t+(b−a)κ) for b ≥ a, so MᵀM costs O(m·n) instead
 /// of O(m²·n); then Cholesky (no inverse). Falls back to QR of M when MᵀM is not
-/// numerically positive definite.
+/// numerically positive definite. The controller composes the same three pieces, keeping
+/// the factor of MᵀM between weight solves.
 pub fn solve_shifted(h: &[f64], kappa: usize, m: usize, r: &[f64]) -> DVector<f64> {
-    solve_shifted_with(h, kappa, m, r, &mut Vec::new())
-}
-
-/// [`solve_shifted`] with `a` as the buffer of the normal matrix.
-fn solve_shifted_with(
-    h: &[f64],
-    kappa: usize,
-    m: usize,
-    r: &[f64],
-    a: &mut Vec<f64>,
-) -> DVector<f64> {
-    shifted_normal_matrix(h, kappa, m, a);
+    let mut a = Vec::new();
+    shifted_normal_matrix(h, kappa, m, &mut a);
     let mut x = shifted_rhs(h, kappa, m, r);
-    if solve_spd_in_place(a, &mut x) {
+    if solve_spd_in_place(&mut a, &mut x) {
         DVector::from_vec(x)
     } else {
         shifted_by_qr(h, kappa, m, r)
