@@ -39,6 +39,14 @@ pub(crate) struct Mode {
     pub mass_ratio: f64,
 }
 
+/// From this many v_s the regularised friction F·tanh(v/v_s) is taken as the full
+/// Coulomb level ±F: 1 − tanh 9 = 3.0e-8, i.e. 9 nN of a 300 mN friction, a static
+/// deflection of 1.5e-10 mm on a 60 N/mm axis (below the integrator's own error). Slow
+/// prints spend most of their samples between 4 and 19 v_s (0.4–1.9 mm/s at the default
+/// v_s), where tanh costs an `exp` in each of the twelve force evaluations of a sample:
+/// saturating from 9 v_s removes three in five of them on the ArcWelder sample.
+pub(crate) const FRICTION_SATURATION_SCALES: f64 = 9.0;
+
 /// The nonlinear forces of one axis (mN), left-hand side of Eq. 29.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct AxisForces {
@@ -66,8 +74,13 @@ impl AxisForces {
         let mut f =
             self.drag_kg_mm * v_mm_s * v_mm_s.abs() + self.cable_kg_mm_s2 * y_mm * y_mm.abs();
         if self.friction_mn != 0.0 {
+            let x = v_mm_s * self.inv_friction_velocity_s_mm;
             f += self.friction_mn
-                * crate::num::tanh_abs_accurate(v_mm_s * self.inv_friction_velocity_s_mm);
+                * if x.abs() >= FRICTION_SATURATION_SCALES {
+                    1.0f64.copysign(x)
+                } else {
+                    crate::num::tanh_abs_accurate(x)
+                };
         }
         if self.slope_per_mm != 0.0 {
             let factor = (1.0 + self.slope_per_mm * y_mm).max(MIN_STIFFNESS_FACTOR);
