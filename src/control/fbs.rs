@@ -104,6 +104,16 @@ pub struct FbfBasis {
     /// Zero-state filtered past functions that straddle a window start (N_w × d): column
     /// m − 1 is the function starting m·κ before the window.
     straddle_filtered: DMatrix<f64>,
+    /// The batch samples of the current functions that reach into the batch of a window
+    /// j ≥ 1 (N_p × N_p/κ, unfiltered: column m is the function starting m·κ into the
+    /// window). The later current functions start after the batch: of a window's solve only
+    /// these N_p/κ coefficients are ever applied (the next window solves the others anew).
+    batch_current: DMatrix<f64>,
+    /// Their rows of the LPFBS solution operator (Eq. 14), N_p/κ × N_w row-major: row m
+    /// times the target r = y_d − Ψ̃_PC γ_P is the m-th current coefficient of the solve.
+    /// Column t is the least-squares solve for the unit target at sample t (by the
+    /// factorisation, like every other solve).
+    applied_rows: Vec<f64>,
 }
 
 impl FbfBasis {
@@ -170,9 +180,22 @@ impl FbfBasis {
                 straddle_filtered[(k, m - 1)] = f.push(spline.value(start, k as i64));
             }
         }
+        let ls = LeastSquares::new(&psi_tilde);
+        let (np, n_a) = (config.batch, config.batch / config.knot_spacing);
+        let batch_current =
+            DMatrix::from_fn(np, n_a, |k, m| spline.value(m as i64 * kappa, k as i64));
+        let mut applied_rows = vec![0.0; n_a * nw];
+        for t in 0..nw {
+            let gamma = ls.solve(&DVector::from_fn(nw, |i, _| f64::from(u8::from(i == t))));
+            for m in 0..n_a {
+                applied_rows[m * nw + t] = gamma[m];
+            }
+        }
         FbfBasis {
-            ls: LeastSquares::new(&psi_tilde),
+            ls,
             ls_first: LeastSquares::new(&psi_tilde_first),
+            batch_current,
+            applied_rows,
             state_response,
             straddle_filtered,
             config,
@@ -373,6 +396,36 @@ impl Horizon {
         self.solve_standard_given(window_ref, &self.past_effect())
     }
 
+    /// Window j ≥ 1: the largest difference over the current batch between the command of
+    /// the current coefficients `gamma_c` and that of the standard solve
+    /// ([`Horizon::solve_standard_given`]) for the same window and past's effect `past`,
+    /// without solving it: the past functions add the same to both, and the standard
+    /// solve's coefficients that reach into the batch are its applied rows times
+    /// y_d − `past` (`r` is scratch).
+    pub(crate) fn departure_from_standard(
+        &self,
+        gamma_c: &DVector<f64>,
+        window_ref: &[f64],
+        past: &[f64],
+        r: &mut Vec<f64>,
+    ) -> f64 {
+        let b = &self.basis;
+        let nw = b.config.window;
+        r.clear();
+        r.extend(window_ref.iter().zip(past).map(|(y, p)| y - p));
+        // Coefficient differences, hybrid − standard, of the functions reaching the batch.
+        let diff: Vec<f64> = b
+            .applied_rows
+            .chunks_exact(nw)
+            .zip(gamma_c.iter())
+            .map(|(row, g)| g - crate::num::spd::dot(row, r))
+            .collect();
+        b.batch_current
+            .row_iter()
+            .map(|s| s.iter().zip(&diff).map(|(s, d)| s * d).sum::<f64>().abs())
+            .fold(0.0, f64::max)
+    }
+
     /// [`Horizon::solve_standard`] with the past's effect ([`Horizon::past_effect`])
     /// already computed (not used in the first window).
     pub(crate) fn solve_standard_given(&self, window_ref: &[f64], past: &[f64]) -> DVector<f64> {
@@ -509,6 +562,54 @@ mod tests {
             mass_kg: 1.0,
             damping_kg_s: 15.7,
             stiffness_kg_s2: 24674.0,
+        }
+    }
+
+    #[test]
+    fn departure_from_the_standard_solve_equals_storing_both_and_sampling_the_batch() {
+        for config in [
+            FbfConfig::default(),
+            FbfConfig {
+                batch: 20,
+                ..FbfConfig::default()
+            },
+        ] {
+            let basis = Arc::new(FbfBasis::new(&paper_model(), 0.001, config));
+            let (np, nw) = (config.batch, config.window);
+            let reference: Vec<f64> = (0..nw + 12 * np)
+                .map(|k| 20.0 * (k as f64 * 0.013).sin() + (k as f64 * 0.21).cos())
+                .collect();
+            let mut h = Horizon::new(basis.clone());
+            let (mut out, mut r) = (Vec::new(), Vec::new());
+            let (mut uh, mut us) = (Vec::new(), Vec::new());
+            for j in 0..12 {
+                let window = &reference[j * np..j * np + nw];
+                if j > 0 {
+                    let past = h.past_effect();
+                    let gamma_s = h.solve_standard_given(window, &past);
+                    // Another set of current coefficients, as a hybrid solve would give.
+                    let gamma_h =
+                        gamma_s.map_with_location(|i, _, g| g + 0.01 * (i as f64 + 1.0).sin());
+                    let departure = h.departure_from_standard(&gamma_h, window, &past, &mut r);
+                    h.store(&gamma_h);
+                    h.batch_samples(&mut uh);
+                    h.store(&gamma_s);
+                    h.batch_samples(&mut us);
+                    let expected = uh
+                        .iter()
+                        .zip(&us)
+                        .map(|(a, b)| (a - b).abs())
+                        .fold(0.0, f64::max);
+                    assert!(expected > 1e-3, "the coefficients differ in the batch");
+                    assert!(
+                        (departure - expected).abs() <= 1e-12 * (1.0 + expected),
+                        "window {j}: {departure} vs {expected}"
+                    );
+                }
+                let gamma = h.solve_standard(window);
+                h.store(&gamma);
+                h.apply_batch(&mut out);
+            }
         }
     }
 

@@ -427,8 +427,6 @@ struct SolveScratch {
     free: Vec<f64>,
     basis: BasisSolve,
     r: Vec<f64>,
-    uh: Vec<f64>,
-    us: Vec<f64>,
     pred: Vec<f64>,
     zeros: Vec<f64>,
     resp: ResponseScratch,
@@ -849,16 +847,17 @@ impl HybridFbf {
         elag.extend_from_slice(e);
         if learn {
             let batch_s = e.len() as f64 * self.h.basis.axis().ts_s();
-            if self.cfg.memory_s.is_finite() {
-                // Exponential forgetting: the data so far lose e^(−n Ts / memory).
-                let rho = (-batch_s / self.cfg.memory_s).exp();
-                self.ridge.forget(rho);
-                self.data_s *= rho;
-            }
-            self.data_s += batch_s;
+            // Exponential forgetting: the data so far lose e^(−n Ts / memory).
+            let rho = if self.cfg.memory_s.is_finite() {
+                (-batch_s / self.cfg.memory_s).exp()
+            } else {
+                1.0
+            };
+            self.data_s = self.data_s * rho + batch_s;
             let t = &mut self.train_scratch;
             batch_sums_into(&ylag, &elag, rf, q, p, self.cfg.n_reference(), e.len(), t);
-            self.ridge.add_sums(&t.g, &t.b, e.len() as u64);
+            self.ridge
+                .forget_and_add_sums(rho, &t.g, &t.b, e.len() as u64);
             self.batches_trained += 1;
             let due = self.weights.is_none()
                 || self.data_s < FULL_RATE_DATA_S
@@ -993,24 +992,15 @@ impl HybridFbf {
             // drifted (it happened hours into a slow print, far from the training data) is
             // caught here, before its command is applied: the batch is standard FBF and
             // the gate must re-earn trust.
-            let gamma_s = self.h.solve_standard_given(window_ref, &past);
-            let (mut uh, mut us) = (std::mem::take(&mut sc.uh), std::mem::take(&mut sc.us));
-            self.h.store(&gamma_h);
-            self.h.batch_samples(&mut uh);
-            self.h.store(&gamma_s);
-            self.h.batch_samples(&mut us);
-            let departure = uh
-                .iter()
-                .zip(&us)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, f64::max);
-            (sc.uh, sc.us) = (uh, us);
+            let departure = self
+                .h
+                .departure_from_standard(&gamma_h, window_ref, &past, &mut sc.r);
             if departure > SANITY_FACTOR * self.recent_error_mm + SANITY_MARGIN_MM {
                 self.fallbacks += 1;
                 self.trusted = false;
                 self.gate_history.clear();
                 hybrid = false;
-                gamma_s
+                self.h.solve_standard_given(window_ref, &past)
             } else {
                 gamma_h
             }
@@ -1301,15 +1291,16 @@ struct TrainScratch {
     phi: Vec<f64>,
     /// The reference features' rows of the batch sums.
     acc: Vec<f64>,
-    /// The batch's Σφφᵀ and Σφ·e_pb.
-    g: DMatrix<f64>,
-    b: DVector<f64>,
+    /// The batch's Σφφᵀ (lower triangle, column-major dim × dim) and Σφ·e_pb.
+    g: Vec<f64>,
+    b: Vec<f64>,
     /// The ridge solve's factor and weights.
     factor: Vec<f64>,
     w: Vec<f64>,
 }
 
-/// Σφφᵀ and Σφ·e_pb over one batch of `n` samples for φ(k) = [1, Y[k..k+q], E[k..k+p],
+/// Σφφᵀ (its lower triangle, column-major; the entries above the diagonal are zero) and
+/// Σφ·e_pb over one batch of `n` samples for φ(k) = [1, Y[k..k+q], E[k..k+p],
 /// R[k]] and target E[k+p], into `s.g` and `s.b` (the other buffers of `s` are scratch),
 /// where `ylag` holds ŷ_pb from q − 1 samples before the batch, `elag` e_pb from p samples
 /// before it, and `rf` the n × n_r reference features. The lag blocks are
@@ -1341,31 +1332,30 @@ fn batch_sums_into(
     lagged(&mut s.e1, elag, &s.ones, p + 1, 1);
     let (yy, ye, ee, y1, e1) = (&s.yy, &s.ye, &s.ee, &s.y1, &s.e1);
     let (ny, ne) = (q, p + 1); // row lengths of the row-major blocks
-    if s.g.shape() != (dim, dim) {
-        s.g = DMatrix::zeros(dim, dim);
-        s.b = DVector::zeros(dim);
-    } else {
-        s.g.fill(0.0);
-        s.b.fill(0.0);
-    }
+    s.g.clear();
+    s.g.resize(dim * dim, 0.0);
+    s.b.clear();
+    s.b.resize(dim, 0.0);
     let (g, b) = (&mut s.g, &mut s.b);
-    g[(0, 0)] = n as f64;
+    // Entry (row i, column j ≤ i) of the column-major lower triangle.
+    let at = |i: usize, j: usize| j * dim + i;
+    g[at(0, 0)] = n as f64;
     b[0] = e1[p];
     for i in 0..q {
-        g[(oy + i, 0)] = y1[i];
+        g[at(oy + i, 0)] = y1[i];
         b[oy + i] = ye[i * ne + p];
-        for j in 0..q {
-            g[(oy + i, oy + j)] = yy[i * ny + j];
+        for j in 0..=i {
+            g[at(oy + i, oy + j)] = yy[i * ny + j];
         }
     }
     for l in 0..p {
-        g[(oe + l, 0)] = e1[l];
+        g[at(oe + l, 0)] = e1[l];
         b[oe + l] = ee[l * ne + p];
         for i in 0..q {
-            g[(oe + l, oy + i)] = ye[i * ne + l];
+            g[at(oe + l, oy + i)] = ye[i * ne + l];
         }
-        for m in 0..p {
-            g[(oe + l, oe + m)] = ee[l * ne + m];
+        for m in 0..=l {
+            g[at(oe + l, oe + m)] = ee[l * ne + m];
         }
     }
     // Reference features: direct sums against every other feature and the target, row c
@@ -1395,15 +1385,9 @@ fn batch_sums_into(
     }
     for c in 0..n_r {
         for a in 0..=or + c {
-            g[(or + c, a)] = acc[c * dim + a];
+            g[at(or + c, a)] = acc[c * dim + a];
         }
         b[or + c] = acc[n_r * dim + c];
-    }
-    // Mirror the lower triangle (the ridge reads the lower one; keep it symmetric anyway).
-    for i in 0..dim {
-        for j in 0..i {
-            g[(j, i)] = g[(i, j)];
-        }
     }
 }
 
@@ -1545,8 +1529,10 @@ mod tests {
         let rf: Vec<f64> = (0..n * n_r).map(|k| (k as f64 * 0.11).sin()).collect();
         let mut sums = TrainScratch::default();
         batch_sums_into(&ylag, &elag, &rf, q, p, n_r, n, &mut sums);
-        let (g, b) = (sums.g, sums.b);
         let dim = 1 + q + p + n_r;
+        // The lower triangle, mirrored.
+        let g = DMatrix::from_fn(dim, dim, |i, j| sums.g[i.min(j) * dim + i.max(j)]);
+        let b = DVector::from_vec(sums.b);
         let mut gd = DMatrix::zeros(dim, dim);
         let mut bd = DVector::zeros(dim);
         for k in 0..n {

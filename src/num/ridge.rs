@@ -279,10 +279,26 @@ pub fn lagged_products_into(a: &[f64], b: &[f64], na: usize, nb: usize, n: usize
 }
 
 impl RecursiveRidge {
-    /// Adds precomputed sums: Σφφᵀ (lower triangle read) and Σφy over `samples` samples.
-    pub fn add_sums(&mut self, phi_phi: &DMatrix<f64>, phi_y: &DVector<f64>, samples: u64) {
-        self.a += phi_phi;
-        self.b += phi_y;
+    /// Forgets and adds in one pass over the lower triangle: Σφφᵀ ← ρ·Σφφᵀ + `phi_phi`,
+    /// Σφy ← ρ·Σφy + `phi_y`, for precomputed sums over `samples` samples (`phi_phi` n × n
+    /// column-major, its lower triangle read). The same values as [`RecursiveRidge::forget`]
+    /// followed by adding the sums.
+    pub fn forget_and_add_sums(&mut self, rho: f64, phi_phi: &[f64], phi_y: &[f64], samples: u64) {
+        let n = self.b.len();
+        assert!(
+            phi_phi.len() == n * n && phi_y.len() == n,
+            "sums of {n} features"
+        );
+        let a = self.a.as_mut_slice();
+        for j in 0..n {
+            let col = j * n + j..(j + 1) * n;
+            for (x, g) in a[col.clone()].iter_mut().zip(&phi_phi[col]) {
+                *x = rho * *x + g;
+            }
+        }
+        for (x, g) in self.b.iter_mut().zip(phi_y) {
+            *x = rho * *x + g;
+        }
         self.samples += samples;
     }
 }
