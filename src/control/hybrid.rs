@@ -1299,7 +1299,7 @@ struct TrainScratch {
     w: Vec<f64>,
 }
 
-/// Σφφᵀ (its lower triangle, column-major; the entries above the diagonal are zero) and
+/// Σφφᵀ (its lower triangle, column-major; the entries above the diagonal are not set) and
 /// Σφ·e_pb over one batch of `n` samples for φ(k) = [1, Y[k..k+q], E[k..k+p],
 /// R[k]] and target E[k+p], into `s.g` and `s.b` (the other buffers of `s` are scratch),
 /// where `ylag` holds ŷ_pb from q − 1 samples before the batch, `elag` e_pb from p samples
@@ -1318,12 +1318,13 @@ fn batch_sums_into(
 ) {
     let dim = 1 + q + p + n_r;
     let (oy, oe, or) = (1, 1 + q, 1 + q + p);
+    // Every buffer below is written whole before it is read (lagged_products_into sets
+    // every entry; g only below the diagonal, the part the ridge reads): resized, never
+    // cleared, they are not zeroed again each batch.
     let lagged = |buf: &mut Vec<f64>, a: &[f64], b: &[f64], na: usize, nb: usize| {
-        buf.clear();
         buf.resize(na * nb, 0.0);
         lagged_products_into(a, b, na, nb, n, buf);
     };
-    s.ones.clear();
     s.ones.resize(n + p + q, 1.0);
     lagged(&mut s.yy, ylag, ylag, q, q);
     lagged(&mut s.ye, ylag, elag, q, p + 1);
@@ -1332,9 +1333,7 @@ fn batch_sums_into(
     lagged(&mut s.e1, elag, &s.ones, p + 1, 1);
     let (yy, ye, ee, y1, e1) = (&s.yy, &s.ye, &s.ee, &s.y1, &s.e1);
     let (ny, ne) = (q, p + 1); // row lengths of the row-major blocks
-    s.g.clear();
     s.g.resize(dim * dim, 0.0);
-    s.b.clear();
     s.b.resize(dim, 0.0);
     let (g, b) = (&mut s.g, &mut s.b);
     // Entry (row i, column j ≤ i) of the column-major lower triangle.
@@ -1361,7 +1360,6 @@ fn batch_sums_into(
     // Reference features: direct sums against every other feature and the target, row c
     // (of the lower triangle) into acc[c·dim..] and acc[n_r·dim + c], contiguous.
     let (phi, acc) = (&mut s.phi, &mut s.acc);
-    phi.clear();
     phi.resize(dim, 0.0);
     acc.clear();
     acc.resize(n_r * dim + n_r, 0.0);
