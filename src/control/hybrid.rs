@@ -118,8 +118,9 @@ pub const IMPROVED_MEMORY_S: f64 = 1800.0;
 /// (the paper) costs the ridge's Cholesky and, in the next window solve, the basis
 /// response, its normal matrix and that matrix's Cholesky — each batch; a new batch is
 /// then at most 20 ms in 60 s (3e-4) of the data, and the weights hardly move between
-/// solves. See docs/CONTROL.md ("Weight refresh") for the measured cost in accuracy.
-pub const IMPROVED_REFRESH_BATCHES: usize = 5;
+/// solves: every 10th batch moved no sample's RMS by more than 0.2 % from every 5th. See
+/// docs/CONTROL.md ("Weight refresh") for the measured cost in accuracy.
+pub const IMPROVED_REFRESH_BATCHES: usize = 10;
 
 /// Until the ridge holds this much data (s of samples, down-weighted by the memory), the
 /// weights are solved every batch: early on each batch moves them a lot (solving every
@@ -1709,7 +1710,7 @@ mod tests {
     }
 
     #[test]
-    fn weights_are_solved_every_batch_for_a_minute_then_every_fifth_and_the_kept_solve_equals_a_fresh_one(
+    fn weights_are_solved_every_batch_for_a_minute_then_at_the_refresh_rate_and_the_kept_solve_equals_a_fresh_one(
     ) {
         use crate::model::{SimOptions, VirtualAxis};
         use crate::profile::Profile;
