@@ -419,6 +419,37 @@ struct BasisSolve {
     factored: bool,
     factor: Vec<f64>,
     inv: Vec<f64>,
+    /// Window solves made with these so far.
+    uses: u64,
+    /// From the second solve with the same weights on: the rows of the solution operator
+    /// (MᵀM)⁻¹Mᵀ for the N_p/κ coefficients the batch applies, n_a × N_w row-major (by
+    /// solves with the factor, as every other solve here).
+    applied: Vec<f64>,
+}
+
+impl BasisSolve {
+    /// Fills `applied` from the factor: row a is Mᵀ·z_a = Σ_c z_a[c]·h(t − cκ) with
+    /// MᵀM z_a = e_a (MᵀM is symmetric, so row a of its inverse is z_a).
+    fn build_applied(&mut self, kappa: usize, m: usize, n_a: usize) {
+        let n = self.h.len();
+        self.applied.clear();
+        self.applied.resize(n_a * n, 0.0);
+        let mut z = vec![0.0; m];
+        for a in 0..n_a {
+            z.fill(0.0);
+            z[a] = 1.0;
+            solve_factored(&self.factor, &self.inv, &mut z);
+            let row = &mut self.applied[a * n..(a + 1) * n];
+            for (c, &zc) in z.iter().enumerate() {
+                let lag = c * kappa;
+                if lag < n {
+                    for (x, hv) in row[lag..].iter_mut().zip(&self.h) {
+                        *x += zc * hv;
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// Buffers of one batch's solve, kept between batches.
@@ -1242,18 +1273,37 @@ impl HybridFbf {
             basis.inv.resize(m, 0.0);
             basis.factored = factor_spd_in_place(&mut basis.factor, &mut basis.inv);
             basis.version = Some(self.weights_version);
+            basis.uses = 0;
+            basis.applied.clear();
         }
         let r = &mut sc.r;
         r.clear();
         r.extend(window_ref.iter().zip(&free).map(|(y, f)| y - f));
+        let n_a = self.h.basis.config().batch / kappa;
         let gamma = (basis.within || !guarded).then(|| {
-            let mut x = shifted_rhs(&basis.h, kappa, m, r);
-            if basis.factored {
-                solve_factored(&basis.factor, &basis.inv, &mut x);
-                DVector::from_vec(x)
-            } else {
-                shifted_by_qr(&basis.h, kappa, m, r)
+            basis.uses += 1;
+            if !basis.factored {
+                return shifted_by_qr(&basis.h, kappa, m, r);
             }
+            if basis.uses >= 2 && n_a < m {
+                // Weights kept from an earlier batch: only the coefficients this batch
+                // applies are needed (the next window solves the others anew), n_a dot
+                // products instead of Mᵀr and two triangular solves.
+                if basis.applied.is_empty() {
+                    basis.build_applied(kappa, m, n_a);
+                }
+                let n = r.len();
+                return DVector::from_iterator(
+                    n_a,
+                    basis
+                        .applied
+                        .chunks_exact(n)
+                        .map(|row| crate::num::spd::dot(row, r)),
+                );
+            }
+            let mut x = shifted_rhs(&basis.h, kappa, m, r);
+            solve_factored(&basis.factor, &basis.inv, &mut x);
+            DVector::from_vec(x)
         });
         (sc.free, sc.basis) = (free, basis);
         gamma
@@ -1728,13 +1778,16 @@ mod tests {
         let mut c = HybridFbf::new(basis, HybridConfig::improved());
         let mut plant = VirtualAxis::new(&p.axes.x, ts, SimOptions::default()).unwrap();
         let (mut out, mut y) = (Vec::new(), Vec::new());
-        let (mut solves_late, mut batches_late, mut compared) = (0u64, 0u64, 0usize);
+        let (mut solves_late, mut batches_late, mut compared, mut by_rows) =
+            (0u64, 0u64, 0usize, 0usize);
         let last = *r.last().unwrap();
         for j in 0..n / cfg.batch {
             let window: Vec<f64> = (0..cfg.window)
                 .map(|k| r.get(j * cfg.batch + k).copied().unwrap_or(last))
                 .collect();
-            // A copy that must rebuild the basis solve gives the same batch, bit for bit.
+            // A copy that must rebuild the basis solve (and then solves the whole window)
+            // gives the same batch: bit for bit while the kept solve also solves the whole
+            // window, to rounding once it applies its rows of the solution operator.
             let mut fresh = c.clone();
             fresh.solve_scratch.basis = BasisSolve::default();
             let mut fresh_out = Vec::new();
@@ -1742,11 +1795,21 @@ mod tests {
             let before = c.weights_version;
             let reused = c.solve_scratch.basis.version == Some(before);
             c.next_batch(&window, &mut out);
-            assert_eq!(
-                out.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
-                fresh_out.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
-                "batch {j}"
-            );
+            if c.solve_scratch.basis.applied.is_empty() {
+                assert_eq!(
+                    out.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                    fresh_out.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                    "batch {j}"
+                );
+            } else {
+                for (a, b) in out.iter().zip(&fresh_out) {
+                    assert!(
+                        (a - b).abs() <= 1e-12 * (1.0 + b.abs()),
+                        "batch {j}: {a} vs {b}"
+                    );
+                }
+                by_rows += usize::from(c.use_hybrid());
+            }
             compared += usize::from(reused && c.use_hybrid());
             y.clear();
             if j == 0 {
@@ -1772,6 +1835,7 @@ mod tests {
             "{solves_late} solves in {batches_late} batches"
         );
         assert!(compared > 300, "kept solves compared: {compared}");
+        assert!(by_rows > 300, "solves by the applied rows: {by_rows}");
     }
 
     #[test]
