@@ -1339,7 +1339,6 @@ struct TrainScratch {
     y1: Vec<f64>,
     e1: Vec<f64>,
     ones: Vec<f64>,
-    phi: Vec<f64>,
     /// The reference features' rows of the batch sums.
     acc: Vec<f64>,
     /// The batch's Σφφᵀ (lower triangle, column-major dim × dim) and Σφ·e_pb.
@@ -1410,25 +1409,28 @@ fn batch_sums_into(
     }
     // Reference features: direct sums against every other feature and the target, row c
     // (of the lower triangle) into acc[c·dim..] and acc[n_r·dim + c], contiguous.
-    let (phi, acc) = (&mut s.phi, &mut s.acc);
-    phi.resize(dim, 0.0);
+    // φ(k) is [1, ylag[k..k+q], elag[k..k+p], rf[k]]: each part is read where it lies.
+    let acc = &mut s.acc;
     acc.clear();
     acc.resize(n_r * dim + n_r, 0.0);
+    let axpy = |row: &mut [f64], x: f64, f: &[f64]| {
+        for (r, f) in row.iter_mut().zip(f) {
+            *r += x * f;
+        }
+    };
     for k in 0..n {
         if n_r == 0 {
             break;
         }
-        phi[0] = 1.0;
-        phi[oy..oe].copy_from_slice(&ylag[k..k + q]);
-        phi[oe..or].copy_from_slice(&elag[k..k + p]);
-        phi[or..].copy_from_slice(&rf[k * n_r..(k + 1) * n_r]);
+        let rk = &rf[k * n_r..(k + 1) * n_r];
         let target = elag[k + p];
         let (rows, rhs) = acc.split_at_mut(n_r * dim);
         for (c, row) in rows.chunks_exact_mut(dim).enumerate() {
-            let x = phi[or + c];
-            for (r, f) in row[..=or + c].iter_mut().zip(&phi[..=or + c]) {
-                *r += x * f;
-            }
+            let x = rk[c];
+            row[0] += x * 1.0;
+            axpy(&mut row[oy..oe], x, &ylag[k..k + q]);
+            axpy(&mut row[oe..or], x, &elag[k..k + p]);
+            axpy(&mut row[or..=or + c], x, &rk[..=c]);
             rhs[c] += x * target;
         }
     }
