@@ -7,7 +7,7 @@
 //! point of that polyline within [`CONTOUR_SEARCH_S`] of the path time it stands for (a
 //! local search: a part whose walls lie close together would otherwise measure the
 //! distance to the neighbouring wall). Statistics are streamed in bounded memory: RMS,
-//! largest, and the 99th percentile from a histogram with 1 % wide bins.
+//! largest, and the 99th percentile from a histogram with 0.5 % wide bins.
 //!
 //! ```
 //! use hfbf_gcode::report::contour::ContourTracker;
@@ -34,19 +34,32 @@ use serde::Serialize;
 /// (0.4 mm away) stays out of reach unless the error is that large.
 pub const CONTOUR_SEARCH_S: f64 = 0.03;
 
-/// Histogram bins per decade (1 % wide).
-const BINS_PER_DECADE: f64 = 100.0;
+/// Bits of an f64's mantissa kept in a histogram bin: 2⁷ bins per octave (0.5 % wide),
+/// read straight off the number's bit pattern.
+const BIN_MANTISSA_BITS: u32 = 7;
 /// Smallest error binned (µm); below it counts in the first bin.
 const HIST_MIN_UM: f64 = 1e-3;
-/// Decades covered: 1 nm to 100 mm.
-const HIST_DECADES: f64 = 8.0;
+/// Largest error binned (µm): 100 mm.
+const HIST_MAX_UM: f64 = 1e5;
+
+/// The histogram bin of a value (µm), clamped to the range.
+fn bin_of(um: f64) -> usize {
+    let v = um.clamp(HIST_MIN_UM, HIST_MAX_UM);
+    ((v.to_bits() - HIST_MIN_UM.to_bits()) >> (52 - BIN_MANTISSA_BITS)) as usize
+}
+
+/// The smallest value of the bin after `b` (µm): bin `b`'s upper edge.
+fn bin_upper_um(b: usize) -> f64 {
+    let first = HIST_MIN_UM.to_bits() >> (52 - BIN_MANTISSA_BITS);
+    f64::from_bits((first + b as u64 + 1) << (52 - BIN_MANTISSA_BITS))
+}
 
 /// Contour error statistics (µm).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct ContourStats {
     /// Root mean square (µm).
     pub rms_um: f64,
-    /// 99th percentile (µm; 1 % bins).
+    /// 99th percentile (µm; 0.5 % bins).
     pub p99_um: f64,
     /// Largest (µm).
     pub max_um: f64,
@@ -69,7 +82,7 @@ impl Default for ContourAcc {
             sq: 0.0,
             max: 0.0,
             n: 0,
-            hist: vec![0; (BINS_PER_DECADE * HIST_DECADES) as usize],
+            hist: vec![0; bin_of(HIST_MAX_UM) + 1],
         }
     }
 }
@@ -81,13 +94,17 @@ impl ContourAcc {
         self.sq += um * um;
         self.max = self.max.max(um);
         self.n += 1;
-        let b = if um > HIST_MIN_UM {
-            ((um / HIST_MIN_UM).log10() * BINS_PER_DECADE) as usize
-        } else {
-            0
-        };
-        let last = self.hist.len() - 1;
-        self.hist[b.min(last)] += 1;
+        self.hist[bin_of(um)] += 1;
+    }
+
+    /// Adds what `other` gathered.
+    pub fn merge(&mut self, other: &ContourAcc) {
+        self.sq += other.sq;
+        self.max = self.max.max(other.max);
+        self.n += other.n;
+        for (a, b) in self.hist.iter_mut().zip(&other.hist) {
+            *a += b;
+        }
     }
 
     /// The statistics so far.
@@ -103,7 +120,7 @@ impl ContourAcc {
         for (b, &c) in self.hist.iter().enumerate() {
             seen += c;
             if seen >= want {
-                p99 = (HIST_MIN_UM * 10f64.powf((b + 1) as f64 / BINS_PER_DECADE)).min(self.max);
+                p99 = bin_upper_um(b).min(self.max);
                 break;
             }
         }
@@ -116,35 +133,53 @@ impl ContourAcc {
     }
 }
 
-/// Squared distance (mm²) from `p` to the polyline through `point(lo)…point(hi)`.
+/// How far beyond the best distance so far the path may wander before the search stops
+/// going that way (mm): the path could come back nearer only after leaving by more than
+/// this, and then what it comes back to is another part of the print.
+pub const SEARCH_MARGIN_MM: f64 = 0.5;
+
+/// Squared distance (mm²) from `p` to the polyline through `point(lo)…point(hi)`,
+/// searched outward from `point(centre)` in both directions, each direction until the path
+/// is more than [`SEARCH_MARGIN_MM`] farther from `p` than the nearest point found.
 pub fn polyline_distance_sq(
     p: [f64; 2],
+    centre: usize,
     lo: usize,
     hi: usize,
     point: impl Fn(usize) -> [f64; 2],
 ) -> f64 {
-    let mut a = point(lo);
-    let mut best = (a[0] - p[0]).powi(2) + (a[1] - p[1]).powi(2);
-    for i in lo + 1..=hi {
-        let b = point(i);
+    let centre = centre.clamp(lo, hi);
+    let c = point(centre);
+    let mut best = (c[0] - p[0]).powi(2) + (c[1] - p[1]).powi(2);
+    // The segment from a to b, its start's squared distance from p known.
+    let seg = |a: [f64; 2], b: [f64; 2]| -> f64 {
         let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
         let (px, py) = (p[0] - a[0], p[1] - a[1]);
         let l2 = dx * dx + dy * dy;
-        // Cheap rejection: the segment lies inside the disc around its start of radius
-        // its length; farther than that from the best so far, skip the projection.
-        let d_a = px * px + py * py;
-        if d_a > best + l2 + 2.0 * (best * l2).sqrt() {
-            a = b;
-            continue;
-        }
         let t = if l2 > 0.0 {
             ((px * dx + py * dy) / l2).clamp(0.0, 1.0)
         } else {
             0.0
         };
-        let (cx, cy) = (px - t * dx, py - t * dy);
-        best = best.min(cx * cx + cy * cy);
-        a = b;
+        (px - t * dx).powi(2) + (py - t * dy).powi(2)
+    };
+    for dir in [1i64, -1] {
+        let mut a = c;
+        let mut i = centre as i64;
+        loop {
+            let j = i + dir;
+            if j < lo as i64 || j > hi as i64 {
+                break;
+            }
+            let b = point(j as usize);
+            best = best.min(seg(a, b));
+            let d_b = ((b[0] - p[0]).powi(2) + (b[1] - p[1]).powi(2)).sqrt();
+            if d_b > best.sqrt() + SEARCH_MARGIN_MM {
+                break;
+            }
+            a = b;
+            i = j;
+        }
     }
     best
 }
@@ -158,20 +193,27 @@ pub struct ContourTracker {
     path: VecDeque<[f64; 2]>,
     /// Global index of `path[0]`.
     base: u64,
-    /// (path index it stands for, nozzle position, counted).
-    pending: VecDeque<(f64, [f64; 2], bool)>,
-    acc: ContourAcc,
+    /// (path index it stands for, nozzle position, class).
+    pending: VecDeque<(f64, [f64; 2], u8)>,
+    /// One accumulator per class of sample (class 0 unless [`ContourTracker::classes`]).
+    acc: Vec<ContourAcc>,
 }
 
 impl ContourTracker {
     /// A tracker for paths sampled every `ts_s`.
     pub fn new(ts_s: f64) -> ContourTracker {
+        Self::classes(ts_s, 1)
+    }
+
+    /// A tracker whose counted samples fall in `n` classes, each with its own statistics
+    /// ([`ContourTracker::push_nozzle_in`], [`ContourTracker::finish_classes`]).
+    pub fn classes(ts_s: f64, n: usize) -> ContourTracker {
         ContourTracker {
             half: (CONTOUR_SEARCH_S / ts_s).round().max(1.0) as usize,
             path: VecDeque::new(),
             base: 0,
             pending: VecDeque::new(),
-            acc: ContourAcc::default(),
+            acc: vec![ContourAcc::default(); n.max(1)],
         }
     }
 
@@ -185,14 +227,19 @@ impl ContourTracker {
     /// `counted` says whether it enters the statistics (e.g. only while printing).
     pub fn push_nozzle(&mut self, at: f64, xy: [f64; 2], counted: bool) {
         if counted {
-            self.pending.push_back((at, xy, true));
-            self.evaluate(false);
+            self.push_nozzle_in(at, xy, 0);
         }
+    }
+
+    /// [`ContourTracker::push_nozzle`] of a counted sample of class `class`.
+    pub fn push_nozzle_in(&mut self, at: f64, xy: [f64; 2], class: u8) {
+        self.pending.push_back((at, xy, class));
+        self.evaluate(false);
     }
 
     fn evaluate(&mut self, all: bool) {
         let known = self.base + self.path.len() as u64;
-        while let Some(&(at, xy, _)) = self.pending.front() {
+        while let Some(&(at, xy, class)) = self.pending.front() {
             let centre = at.max(0.0).round() as u64;
             if !all && centre + (self.half as u64) >= known {
                 break;
@@ -208,11 +255,12 @@ impl ContourTracker {
             let hi = (centre + self.half as u64).clamp(self.base, last);
             let d2 = polyline_distance_sq(
                 xy,
+                (centre.clamp(self.base, last) - self.base) as usize,
                 (lo - self.base) as usize,
                 (hi - self.base) as usize,
                 |i| self.path[i],
             );
-            self.acc.add(d2.sqrt());
+            self.acc[class as usize].add(d2.sqrt());
         }
         // Keep what the oldest waiting (or the next) sample may search.
         let oldest = self
@@ -227,9 +275,22 @@ impl ContourTracker {
     }
 
     /// Evaluates what is left and returns the statistics.
-    pub fn finish(mut self) -> ContourStats {
+    pub fn finish(self) -> ContourStats {
+        self.finish_classes()[0]
+    }
+
+    /// Evaluates what is left; the statistics of each class and of all together (last).
+    pub fn finish_classes(mut self) -> Vec<ContourStats> {
         self.evaluate(true);
-        self.acc.stats()
+        let mut all = ContourAcc::default();
+        for a in &self.acc {
+            all.merge(a);
+        }
+        self.acc
+            .iter()
+            .chain([&all])
+            .map(ContourAcc::stats)
+            .collect()
     }
 }
 
@@ -241,10 +302,10 @@ mod tests {
     fn a_corner_cut_is_its_distance_to_the_nearest_leg() {
         // An L-shaped path; a nozzle point inside the corner, 0.01 mm from both legs.
         let pts = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]];
-        let d2 = polyline_distance_sq([0.99, 0.01], 0, 2, |i| pts[i]);
+        let d2 = polyline_distance_sq([0.99, 0.01], 0, 0, 2, |i| pts[i]);
         assert!((d2.sqrt() - 0.01).abs() < 1e-12);
         // Beyond the end: the distance to the end point.
-        let d2 = polyline_distance_sq([1.0, 1.5], 0, 2, |i| pts[i]);
+        let d2 = polyline_distance_sq([1.0, 1.5], 2, 0, 2, |i| pts[i]);
         assert!((d2.sqrt() - 0.5).abs() < 1e-12);
     }
 
@@ -278,7 +339,7 @@ mod tests {
             a.add(k as f64 * 1e-6 + 1e-6);
         }
         let s = a.stats();
-        assert!((s.p99_um / 9.9 - 1.0).abs() < 0.025, "{}", s.p99_um);
+        assert!((s.p99_um / 9.9 - 1.0).abs() < 0.01, "{}", s.p99_um);
         assert!((s.max_um - 10.0).abs() < 1e-9);
     }
 }
