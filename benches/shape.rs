@@ -20,13 +20,14 @@ const FILE: &str = concat!(
     "/tests/data/gcode/prusaslicer-2.3.3_3dbenchy.gcode"
 );
 
-fn shape(input: &[u8], p: &Profile, controller: Controller) -> (usize, f64) {
+fn shape(input: &[u8], p: &Profile, controllers: [Controller; 2]) -> (usize, f64) {
     let opts = ShapeOptions {
-        controller,
-        tolerance_mm: 0.001,
+        controllers,
+        tolerance_mm: hfbf_gcode::shape::DEFAULT_TOLERANCE_MM,
         sim: SimOptions::default(),
         max_deviation_mm: 5.0,
-        hold_rest_s: hfbf_gcode::shape::default_hold_rest_s(p),
+        settle_s: hfbf_gcode::shape::default_settle_s(p),
+        firmware_shaper: hfbf_gcode::shape::FirmwareShaperMode::Off,
     };
     let mut out = Vec::with_capacity(input.len() * 8);
     let mut map = Vec::new();
@@ -41,7 +42,7 @@ fn benches(c: &mut Criterion) {
     g.sample_size(10);
     let mut fbs_s = f64::NAN;
     for name in ["fbs", "hybrid"] {
-        let controller = Controller::from_name(name).unwrap();
+        let controller = Controller::for_printer(name, &p).unwrap();
         // Best of three one-shot runs, for the same-run ratio (the machine's speed cancels).
         let mut dt = f64::INFINITY;
         let mut print_s = 0.0;

@@ -29,19 +29,21 @@ impl ItemSink for Moves {
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let input = std::fs::read(&args[1]).unwrap();
-    let controller = Controller::from_name(args.get(2).map_or("fbs", |s| s.as_str())).unwrap();
     let p = match args.get(3) {
         Some(path) => Profile::from_file(std::path::Path::new(path)).unwrap(),
         None => Profile::default_profile(),
     };
+    let controllers =
+        Controller::for_printer(args.get(2).map_or("fbs", |s| s.as_str()), &p).unwrap();
     let mut out = Vec::new();
     let mut map = Vec::new();
     let opts = ShapeOptions {
-        controller,
-        tolerance_mm: 0.001,
+        controllers,
+        tolerance_mm: hfbf_gcode::shape::DEFAULT_TOLERANCE_MM,
         sim: SimOptions::default(),
         max_deviation_mm: 5.0,
-        hold_rest_s: hfbf_gcode::shape::default_hold_rest_s(&p),
+        settle_s: hfbf_gcode::shape::default_settle_s(&p),
+        firmware_shaper: hfbf_gcode::shape::FirmwareShaperMode::Off,
     };
     shape_reader(&input[..], &p, &p, &opts, &mut out, &mut map, |_| {}).unwrap();
     let law = Law::firmware(&p, HostTiming::Batch);

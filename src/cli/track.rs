@@ -51,7 +51,7 @@ struct AxisJson {
 
 #[derive(Serialize)]
 struct TrackJson {
-    controller: &'static str,
+    controller: String,
     axes: BTreeMap<&'static str, AxisJson>,
     ts_s: f64,
     profile: String,
@@ -59,14 +59,14 @@ struct TrackJson {
 }
 
 pub fn run(args: TrackArgs) -> anyhow::Result<()> {
-    let controller = Controller::from_name(&args.controller).ok_or_else(|| {
+    let profile = super::load_profile(args.profile.as_deref())?;
+    let controller = Controller::for_printer(&args.controller, &profile).ok_or_else(|| {
         anyhow::anyhow!(
             "unknown controller '{}' (expected one of: {})",
             args.controller,
             Controller::names().join(", ")
         )
     })?;
-    let profile = super::load_profile(args.profile.as_deref())?;
     let plant = match &args.plant {
         Some(p) => super::load_profile(Some(p))?,
         None => profile.clone(),
@@ -128,7 +128,10 @@ pub fn run(args: TrackArgs) -> anyhow::Result<()> {
                     .zip(&run.output)
                     .map(|(a, b)| (a - b) * 1e3)
                     .collect();
-                Some((format!("{} error, {}", names[i], controller.name()), e))
+                Some((
+                    format!("{} error, {}", names[i], args.controller.as_str()),
+                    e,
+                ))
             })
             .collect();
         let series: Vec<Series> = errors
@@ -140,7 +143,7 @@ pub fn run(args: TrackArgs) -> anyhow::Result<()> {
             .collect();
         let first = reference.axes().into_iter().flatten().next().unwrap_or(&[]);
         let svg = tracking_svg(
-            &format!("{} on {}", controller.name(), plant.name),
+            &format!("{} on {}", args.controller.as_str(), plant.name),
             reference.ts_s,
             first,
             &series,
@@ -151,7 +154,7 @@ pub fn run(args: TrackArgs) -> anyhow::Result<()> {
         f.commit()?;
     }
     let result = TrackJson {
-        controller: controller.name(),
+        controller: args.controller.clone(),
         axes,
         ts_s: reference.ts_s,
         profile: profile.name.clone(),

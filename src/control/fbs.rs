@@ -86,41 +86,26 @@ impl FbfConfig {
     }
 }
 
-/// Everything about the filtered basis that does not change from window to window.
+/// What the linear model contributes to a window: its filtered basis, its free response to
+/// the state at the window start and to the past functions straddling it.
 #[derive(Debug, Clone)]
-pub struct FbfBasis {
-    config: FbfConfig,
-    spline: UniformBSpline,
+struct ModelBasis {
     axis: DiscreteAxis,
     /// Zero-state filtered current basis of a window j ≥ 1: column m starts at m·κ.
     psi_tilde: DMatrix<f64>,
-    ls: LeastSquares,
-    /// First window: least squares over the functions starting at −d·κ, …, N_w − κ,
-    /// filtered from rest in equilibrium with each function's value at t = 0.
-    ls_first: LeastSquares,
+    /// First window: the functions starting at −d·κ, …, N_w − κ, filtered from rest in
+    /// equilibrium with each function's value at t = 0 (N_w × (N_w/κ + d)).
+    psi_tilde_first: DMatrix<f64>,
     /// Window response (N_w × 3) to the model state at the window start with no input:
     /// columns for y = 1, ẏ = 1, and the last command sample = 1.
     state_response: DMatrix<f64>,
     /// Zero-state filtered past functions that straddle a window start (N_w × d): column
     /// m − 1 is the function starting m·κ before the window.
     straddle_filtered: DMatrix<f64>,
-    /// The batch samples of the current functions that reach into the batch of a window
-    /// j ≥ 1 (N_p × N_p/κ, unfiltered: column m is the function starting m·κ into the
-    /// window). The later current functions start after the batch: of a window's solve only
-    /// these N_p/κ coefficients are ever applied (the next window solves the others anew).
-    batch_current: DMatrix<f64>,
-    /// Their rows of the LPFBS solution operator (Eq. 14), N_p/κ × N_w row-major: row m
-    /// times the target r = y_d − Ψ̃_PC γ_P is the m-th current coefficient of the solve.
-    /// Column t is the least-squares solve for the unit target at sample t (by the
-    /// factorisation, like every other solve).
-    applied_rows: Vec<f64>,
 }
 
-impl FbfBasis {
-    /// Precomputes the filtered basis for an axis model at sample time `ts_s`.
-    pub fn new(model: &AxisModel, ts_s: f64, config: FbfConfig) -> FbfBasis {
-        config.validate();
-        let spline = UniformBSpline::new(config.degree, config.knot_spacing);
+impl ModelBasis {
+    fn new(model: &AxisModel, ts_s: f64, config: &FbfConfig, spline: &UniformBSpline) -> Self {
         let axis = DiscreteAxis::from_model(model, ts_s);
         let kappa = config.knot_spacing as i64;
         let nw = config.window;
@@ -180,10 +165,50 @@ impl FbfBasis {
                 straddle_filtered[(k, m - 1)] = f.push(spline.value(start, k as i64));
             }
         }
-        let ls = LeastSquares::new(&psi_tilde);
+        ModelBasis {
+            axis,
+            psi_tilde,
+            psi_tilde_first,
+            state_response,
+            straddle_filtered,
+        }
+    }
+}
+
+/// Everything about the filtered basis that does not change from window to window.
+#[derive(Debug, Clone)]
+pub struct FbfBasis {
+    config: FbfConfig,
+    spline: UniformBSpline,
+    /// G_pb's part.
+    nominal: ModelBasis,
+    /// Least squares of a window j ≥ 1 (Eq. 14) and of the first window.
+    ls: LeastSquares,
+    ls_first: LeastSquares,
+    /// The batch samples of the current functions that reach into the batch of a window
+    /// j ≥ 1 (N_p × N_p/κ, unfiltered: column m is the function starting m·κ into the
+    /// window). The later current functions start after the batch: of a window's solve only
+    /// these N_p/κ coefficients are ever applied (the next window solves the others anew).
+    batch_current: DMatrix<f64>,
+    /// Their rows of the LPFBS solution operator (Eq. 14), N_p/κ × N_w row-major: row m
+    /// times the target r = y_d − Ψ̃_PC γ_P is the m-th current coefficient of the solve.
+    /// Column t is the least-squares solve for the unit target at sample t (by the
+    /// factorisation, like every other solve).
+    applied_rows: Vec<f64>,
+}
+
+impl FbfBasis {
+    /// Precomputes the filtered basis for an axis model at sample time `ts_s`.
+    pub fn new(model: &AxisModel, ts_s: f64, config: FbfConfig) -> FbfBasis {
+        config.validate();
+        let spline = UniformBSpline::new(config.degree, config.knot_spacing);
+        let nominal = ModelBasis::new(model, ts_s, &config, &spline);
+        let ls = LeastSquares::new(&nominal.psi_tilde);
+        let kappa = config.knot_spacing as i64;
         let (np, n_a) = (config.batch, config.batch / config.knot_spacing);
         let batch_current =
             DMatrix::from_fn(np, n_a, |k, m| spline.value(m as i64 * kappa, k as i64));
+        let nw = config.window;
         let mut applied_rows = vec![0.0; n_a * nw];
         for t in 0..nw {
             let gamma = ls.solve(&DVector::from_fn(nw, |i, _| f64::from(u8::from(i == t))));
@@ -193,15 +218,12 @@ impl FbfBasis {
         }
         FbfBasis {
             ls,
-            ls_first: LeastSquares::new(&psi_tilde_first),
+            ls_first: LeastSquares::new(&nominal.psi_tilde_first),
             batch_current,
             applied_rows,
-            state_response,
-            straddle_filtered,
             config,
             spline,
-            axis,
-            psi_tilde,
+            nominal,
         }
     }
 
@@ -217,19 +239,38 @@ impl FbfBasis {
 
     /// The discretised axis model G_pb.
     pub fn axis(&self) -> &DiscreteAxis {
-        &self.axis
+        &self.nominal.axis
     }
 
     /// Zero-state filtered current basis of a window after the first (N_w × N_w/κ).
     pub fn psi_tilde(&self) -> &DMatrix<f64> {
-        &self.psi_tilde
+        &self.nominal.psi_tilde
     }
 
     /// Number of current coefficients in a window after the first.
     pub fn n_current(&self) -> usize {
-        self.psi_tilde.ncols()
+        self.nominal.psi_tilde.ncols()
     }
 }
+
+/// A stretch of a window, samples `from..=to`, where the command must stand still: the
+/// firmware runs an extruder-only or z-only move there (a retraction, a layer change),
+/// during which x and y do not move whatever was planned for them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Hold {
+    /// First window sample held.
+    pub from: usize,
+    /// Last window sample held (inclusive).
+    pub to: usize,
+    /// The value the command stands at, when the hold began before this window (mm).
+    pub value: Option<f64>,
+}
+
+/// Weight of a hold row against a tracking row of the window solve (both in mm): a command
+/// that moved 1 µm during a hold would cost as much as a 1 mm tracking error at one sample.
+/// The firmware holds x/y still there whatever the command does, so the solve must plan
+/// for it: settle before, start after.
+pub const HOLD_WEIGHT: f64 = 1000.0;
 
 /// B-spline coefficients by basis index b; basis b starts at sample (b − d)·κ, so the
 /// first d straddle t = 0.
@@ -264,7 +305,7 @@ pub(crate) struct Horizon {
 
 impl Horizon {
     pub(crate) fn new(basis: Arc<FbfBasis>) -> Horizon {
-        let model = basis.axis.filter_at_rest(0.0);
+        let model = basis.nominal.axis.filter_at_rest(0.0);
         Horizon {
             basis,
             coeffs: Coefficients::default(),
@@ -299,8 +340,8 @@ impl Horizon {
     /// [`Horizon::past_effect`] into `out`.
     pub(crate) fn past_effect_into(&self, out: &mut Vec<f64>) {
         let st = self.model.state();
-        let o = &self.basis.state_response;
-        let sf = &self.basis.straddle_filtered;
+        let o = &self.basis.nominal.state_response;
+        let sf = &self.basis.nominal.straddle_filtered;
         let first = self.first_current();
         let nw = self.basis.config.window;
         // The three state columns in one pass, added in the order successive axpys would.
@@ -322,6 +363,15 @@ impl Horizon {
         }
     }
 
+    /// The target of a window: y_d − `past` (y_d in the first window).
+    fn target(&self, window_ref: &[f64], past: &[f64]) -> Vec<f64> {
+        if self.j == 0 {
+            window_ref.to_vec()
+        } else {
+            window_ref.iter().zip(past).map(|(y, p)| y - p).collect()
+        }
+    }
+
     /// Stores the solved current coefficients of window j (all of them; the ones past the
     /// batch are provisional and overwritten next window).
     pub(crate) fn store(&mut self, gamma_c: &DVector<f64>) {
@@ -336,13 +386,18 @@ impl Horizon {
     pub(crate) fn apply_batch(&mut self, out: &mut Vec<f64>) {
         self.batch_samples(out);
         self.before_batch = Some((self.model, self.j == 0));
-        if self.j == 0 {
-            self.model = self.basis.axis.filter_at_rest(out[0]);
+        self.advance(out, self.j == 0);
+        self.j += 1;
+    }
+
+    /// Drives the model with `applied` (from rest at its first sample in a first window).
+    fn advance(&mut self, applied: &[f64], first: bool) {
+        if first {
+            self.model = self.basis.nominal.axis.filter_at_rest(applied[0]);
         }
-        for &u in out.iter() {
+        for &u in applied {
             self.model.push(u);
         }
-        self.j += 1;
     }
 
     /// The last batch was applied as `applied` instead of as computed (the travel range
@@ -352,14 +407,8 @@ impl Horizon {
         let Some((before, first)) = self.before_batch else {
             return;
         };
-        self.model = if first {
-            self.basis.axis.filter_at_rest(applied[0])
-        } else {
-            before
-        };
-        for &u in applied {
-            self.model.push(u);
-        }
+        self.model = before;
+        self.advance(applied, first);
     }
 
     /// The current batch's command from the stored coefficients, without applying it.
@@ -410,13 +459,12 @@ impl Horizon {
         r: &mut Vec<f64>,
     ) -> f64 {
         let b = &self.basis;
-        let nw = b.config.window;
         r.clear();
         r.extend(window_ref.iter().zip(past).map(|(y, p)| y - p));
         // Coefficient differences, hybrid − standard, of the functions reaching the batch.
         let diff: Vec<f64> = b
             .applied_rows
-            .chunks_exact(nw)
+            .chunks_exact(r.len())
             .zip(gamma_c.iter())
             .map(|(row, g)| g - crate::num::spd::dot(row, r))
             .collect();
@@ -432,12 +480,125 @@ impl Horizon {
         if self.j == 0 {
             return self.solve_standard(window_ref);
         }
-        let r = DVector::from_iterator(
-            window_ref.len(),
-            window_ref.iter().zip(past).map(|(y, p)| y - p),
-        );
-        self.basis.ls.solve(&r)
+        self.basis
+            .ls
+            .solve(&DVector::from_vec(self.target(window_ref, past)))
     }
+}
+
+impl Horizon {
+    /// The current functions' values at window sample `k` (into `row`, one per current
+    /// coefficient) and the command the past coefficients give there.
+    fn command_row(&self, k: usize, row: &mut [f64]) -> f64 {
+        let cfg = self.basis.config;
+        let (kappa, d) = (cfg.knot_spacing as i64, cfg.degree as i64);
+        let spline = &self.basis.spline;
+        let k = k as i64;
+        if self.j == 0 {
+            for (c, v) in row.iter_mut().enumerate() {
+                *v = spline.value((c as i64 - d) * kappa, k);
+            }
+            return 0.0;
+        }
+        for (m, v) in row.iter_mut().enumerate() {
+            *v = spline.value(m as i64 * kappa, k);
+        }
+        let first = self.first_current();
+        (1..=cfg.degree.min(first))
+            .map(|m| self.coeffs.gamma[first - m] * spline.value(-(m as i64) * kappa, k))
+            .sum()
+    }
+
+    /// Rows (×[`HOLD_WEIGHT`]) saying the command stands still over each hold of the
+    /// window: at its value when that is known, else each sample equal to the one before.
+    pub(crate) fn hold_rows(&self, holds: &[Hold]) -> (DMatrix<f64>, DVector<f64>) {
+        let n = if self.j == 0 {
+            self.basis.nominal.psi_tilde_first.ncols()
+        } else {
+            self.basis.nominal.psi_tilde.ncols()
+        };
+        let nw = self.basis.config.window;
+        let mut rows: Vec<(Vec<f64>, f64)> = Vec::new();
+        let (mut a, mut b) = (vec![0.0; n], vec![0.0; n]);
+        for h in holds {
+            let to = h.to.min(nw - 1);
+            match h.value {
+                Some(c) => {
+                    for k in h.from..=to {
+                        let past = self.command_row(k, &mut a);
+                        rows.push((a.clone(), c - past));
+                    }
+                }
+                None => {
+                    for k in h.from..to {
+                        let pa = self.command_row(k, &mut a);
+                        let pb = self.command_row(k + 1, &mut b);
+                        rows.push((b.iter().zip(&a).map(|(x, y)| x - y).collect(), pa - pb));
+                    }
+                }
+            }
+        }
+        let mut m = DMatrix::zeros(rows.len(), n);
+        let mut r = DVector::zeros(rows.len());
+        for (i, (row, rhs)) in rows.into_iter().enumerate() {
+            for (c, v) in row.into_iter().enumerate() {
+                m[(i, c)] = HOLD_WEIGHT * v;
+            }
+            r[i] = HOLD_WEIGHT * rhs;
+        }
+        (m, r)
+    }
+
+    /// The LPFBS solve of the current window (Eq. 14) with the command held still over
+    /// `holds`: least squares of the tracking rows and the hold rows together. `past` is the
+    /// past's effect on the window (ignored in the first window).
+    pub(crate) fn solve_standard_holding(
+        &self,
+        window_ref: &[f64],
+        past: &[f64],
+        holds: &[Hold],
+    ) -> DVector<f64> {
+        let psi = if self.j == 0 {
+            &self.basis.nominal.psi_tilde_first
+        } else {
+            &self.basis.nominal.psi_tilde
+        };
+        let target = self.target(window_ref, past);
+        let (rows, rhs) = self.hold_rows(holds);
+        solve_stacked(psi, &target, &rows, &rhs)
+    }
+
+    /// The largest difference over the current batch between the commands of two sets of
+    /// current coefficients; leaves `b` stored.
+    pub(crate) fn batch_departure(&mut self, a: &DVector<f64>, b: &DVector<f64>) -> f64 {
+        let (mut ua, mut ub) = (Vec::new(), Vec::new());
+        self.store(a);
+        self.batch_samples(&mut ua);
+        self.store(b);
+        self.batch_samples(&mut ub);
+        ua.iter()
+            .zip(&ub)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max)
+    }
+}
+
+/// min ‖target − A x‖² + ‖rhs − rows·x‖² (both blocks stacked, one QR).
+pub(crate) fn solve_stacked(
+    a: &DMatrix<f64>,
+    target: &[f64],
+    rows: &DMatrix<f64>,
+    rhs: &DVector<f64>,
+) -> DVector<f64> {
+    let (n, m) = (a.nrows(), a.ncols());
+    let k = rows.nrows();
+    let mut stacked = DMatrix::zeros(n + k, m);
+    stacked.view_mut((0, 0), (n, m)).copy_from(a);
+    stacked.view_mut((n, 0), (k, m)).copy_from(rows);
+    let mut b = DVector::zeros(n + k);
+    b.as_mut_slice()[..n].copy_from_slice(target);
+    b.as_mut_slice()[n..].copy_from_slice(rhs.as_slice());
+    LeastSquares::new(&stacked).solve(&b)
 }
 
 /// y += a·x.
@@ -475,10 +636,31 @@ impl StandardFbf {
         self.h.apply_batch(out);
     }
 
+    /// [`StandardFbf::next_batch`] with the command held still over `holds` (window
+    /// samples; see [`Hold`]).
+    pub fn next_batch_holding(&mut self, window_ref: &[f64], holds: &[Hold], out: &mut Vec<f64>) {
+        if holds.is_empty() {
+            return self.next_batch(window_ref, out);
+        }
+        let past = if self.h.j == 0 {
+            Vec::new()
+        } else {
+            self.h.past_effect()
+        };
+        let gamma_c = self.h.solve_standard_holding(window_ref, &past, holds);
+        self.h.store(&gamma_c);
+        self.h.apply_batch(out);
+    }
+
     /// Starts a new receding horizon (a new motion chunk from rest): the next batch is a
     /// first window again.
     pub fn restart(&mut self) {
         self.h = Horizon::new(self.h.basis.clone());
+    }
+
+    /// Whether the next batch is a chunk's first window.
+    pub fn is_first_window(&self) -> bool {
+        self.h.j == 0
     }
 
     /// The last batch was applied as `applied` (see [`Horizon::reapply`]).
@@ -633,7 +815,7 @@ mod tests {
             })
             .collect();
         let u = StandardFbf::new(basis.clone()).run(&reference);
-        let y = basis.axis.filter_from_rest(u[0], &u);
+        let y = basis.axis().filter_from_rest(u[0], &u);
         let max_err = y
             .iter()
             .zip(&reference)
@@ -641,7 +823,7 @@ mod tests {
             .fold(0.0, f64::max);
         assert!(max_err < 1e-4, "max model error {max_err} mm");
         // The raw command would vibrate: the error without shaping is far larger.
-        let y0 = basis.axis.filter_from_rest(reference[0], &reference);
+        let y0 = basis.axis().filter_from_rest(reference[0], &reference);
         let max0 = y0
             .iter()
             .zip(&reference)

@@ -38,7 +38,7 @@ use std::sync::Arc;
 
 use nalgebra::{DMatrix, DVector};
 
-use super::fbs::{run_receding, FbfBasis, FbfConfig, Horizon};
+use super::fbs::{run_receding, solve_stacked, FbfBasis, FbfConfig, Hold, Horizon};
 use crate::model::AxisFilter;
 use crate::num::ridge::lagged_products_into;
 use crate::num::spd::{factor_spd_in_place, solve_factored, solve_spd_in_place};
@@ -671,9 +671,14 @@ pub struct HybridFbf {
 pub const SANITY_FACTOR: f64 = 2.0;
 /// See [`SANITY_FACTOR`] (mm).
 pub const SANITY_MARGIN_MM: f64 = 0.05;
-/// Largest relative difference between the learnt model's and the physics model's response
-/// to a basis function that the hybrid solve accepts.
-pub const GAIN_TOLERANCE: f64 = 0.3;
+/// Largest relative difference between the learnt model's and the physics model's
+/// response to a basis function that the hybrid solve accepts, over the window (the
+/// shape: a printer whose mode sits a few percent off G_pb's rings out of phase with it,
+/// 0.3–0.6 here for 5 %), and in its sum (the static gain: a command moves the axis by
+/// as much as G_pb says once it has settled).
+pub const GAIN_TOLERANCE: f64 = 0.7;
+/// See [`GAIN_TOLERANCE`].
+pub const STATIC_GAIN_TOLERANCE: f64 = 0.3;
 
 /// A measured batch of a recording.
 #[derive(Debug, Clone, Copy)]
@@ -735,6 +740,11 @@ impl HybridFbf {
             recent_error_mm: 0.0,
             fallbacks: 0,
         }
+    }
+
+    /// Whether the next batch is a chunk's first window.
+    pub fn is_first_window(&self) -> bool {
+        self.h.j == 0
     }
 
     /// Batches in which the sanity bound fell back to the standard command.
@@ -992,6 +1002,12 @@ impl HybridFbf {
     /// (N_w samples). Call [`HybridFbf::observe`] with the measured positions of this
     /// batch before the next call.
     pub fn next_batch(&mut self, window_ref: &[f64], out: &mut Vec<f64>) {
+        self.next_batch_holding(window_ref, &[], out);
+    }
+
+    /// [`HybridFbf::next_batch`] with the command held still over `holds` (window samples,
+    /// [`Hold`]): the hold rows join the window's least squares, hybrid or standard.
+    pub fn next_batch_holding(&mut self, window_ref: &[f64], holds: &[Hold], out: &mut Vec<f64>) {
         let np = self.h.basis.config().batch;
         assert_eq!(
             window_ref.len(),
@@ -1007,15 +1023,22 @@ impl HybridFbf {
         let mut sc = std::mem::take(&mut self.solve_scratch);
         // Ψ̃_PC γ_P, for the hybrid solve and the standard one it is checked against.
         let mut past = std::mem::take(&mut sc.past);
-        if hybrid {
+        if hybrid || (!holds.is_empty() && self.h.j > 0) {
             self.h.past_effect_into(&mut past);
         }
         let gamma_h = if hybrid {
-            self.solve_hybrid(window_ref, &rf, &past, self.cfg.guarded, &mut sc)
+            self.solve_hybrid(window_ref, &rf, &past, self.cfg.guarded, holds, &mut sc)
         } else {
             None
         };
         let guarded = self.cfg.guarded;
+        let standard = |h: &Horizon| {
+            if holds.is_empty() {
+                h.solve_standard_given(window_ref, &past)
+            } else {
+                h.solve_standard_holding(window_ref, &past, holds)
+            }
+        };
         let gamma_c = if let (Some(gamma_h), false) = (&gamma_h, guarded) {
             gamma_h.clone()
         } else if let Some(gamma_h) = gamma_h {
@@ -1024,15 +1047,21 @@ impl HybridFbf {
             // drifted (it happened hours into a slow print, far from the training data) is
             // caught here, before its command is applied: the batch is standard FBF and
             // the gate must re-earn trust.
-            let departure = self
-                .h
-                .departure_from_standard(&gamma_h, window_ref, &past, &mut sc.r);
+            let (departure, gamma_s) = if holds.is_empty() {
+                let d = self
+                    .h
+                    .departure_from_standard(&gamma_h, window_ref, &past, &mut sc.r);
+                (d, None)
+            } else {
+                let g = standard(&self.h);
+                (self.h.batch_departure(&gamma_h, &g), Some(g))
+            };
             if departure > SANITY_FACTOR * self.recent_error_mm + SANITY_MARGIN_MM {
                 self.fallbacks += 1;
                 self.trusted = false;
                 self.gate_history.clear();
                 hybrid = false;
-                self.h.solve_standard_given(window_ref, &past)
+                gamma_s.unwrap_or_else(|| standard(&self.h))
             } else {
                 gamma_h
             }
@@ -1044,7 +1073,11 @@ impl HybridFbf {
                 self.gate_history.clear();
                 hybrid = false;
             }
-            self.h.solve_standard(window_ref)
+            if holds.is_empty() {
+                self.h.solve_standard(window_ref)
+            } else {
+                standard(&self.h)
+            }
         };
         sc.past = past;
         self.solve_scratch = sc;
@@ -1219,6 +1252,7 @@ impl HybridFbf {
         rf: &[f64],
         past: &[f64],
         guarded: bool,
+        holds: &[Hold],
         sc: &mut SolveScratch,
     ) -> Option<DVector<f64>> {
         let w = self.weights.as_ref().expect("trained");
@@ -1262,12 +1296,16 @@ impl HybridFbf {
                 &mut sc.resp,
             );
             sc.zeros = zeros;
-            let (mut diff, mut norm) = (0.0, 0.0);
+            let (mut diff, mut norm, mut sum_h, mut sum_0) = (0.0, 0.0, 0.0, 0.0);
             for (a, b) in basis.h.iter().zip(&col0) {
                 diff += (a - b) * (a - b);
                 norm += b * b;
+                sum_h += a;
+                sum_0 += b;
             }
-            basis.within = diff <= GAIN_TOLERANCE * GAIN_TOLERANCE * norm; // false for NaN too
+            // (Both false for NaN too.)
+            basis.within = diff <= GAIN_TOLERANCE * GAIN_TOLERANCE * norm
+                && (sum_h - sum_0).abs() <= STATIC_GAIN_TOLERANCE * sum_0.abs();
             shifted_normal_matrix(&basis.h, kappa, m, &mut basis.factor);
             basis.inv.clear();
             basis.inv.resize(m, 0.0);
@@ -1282,6 +1320,13 @@ impl HybridFbf {
         let n_a = self.h.basis.config().batch / kappa;
         let gamma = (basis.within || !guarded).then(|| {
             basis.uses += 1;
+            if !holds.is_empty() {
+                // Holds in the window: the shifted basis as a dense matrix, its rows and
+                // the hold rows in one least squares (a few windows per hold).
+                let mm = shifted_matrix(&basis.h, kappa, m);
+                let (rows, rhs) = self.h.hold_rows(holds);
+                return solve_stacked(&mm, r, &rows, &rhs);
+            }
             if !basis.factored {
                 return shifted_by_qr(&basis.h, kappa, m, r);
             }
@@ -1505,15 +1550,19 @@ fn shifted_rhs(h: &[f64], kappa: usize, m: usize, r: &[f64]) -> Vec<f64> {
 
 /// [`solve_shifted`] by QR of M, for when MᵀM is not numerically positive definite.
 fn shifted_by_qr(h: &[f64], kappa: usize, m: usize, r: &[f64]) -> DVector<f64> {
+    LeastSquares::new(&shifted_matrix(h, kappa, m)).solve(&DVector::from_column_slice(r))
+}
+
+/// M = L_dd,a Ψ̃_C as a dense matrix: column c is `h` delayed by c·κ.
+fn shifted_matrix(h: &[f64], kappa: usize, m: usize) -> DMatrix<f64> {
     let n = h.len();
-    let mm = DMatrix::from_fn(n, m, |k, c| {
+    DMatrix::from_fn(n, m, |k, c| {
         if k >= c * kappa {
             h[k - c * kappa]
         } else {
             0.0
         }
-    });
-    LeastSquares::new(&mm).solve(&DVector::from_column_slice(r))
+    })
 }
 
 #[cfg(test)]
@@ -1668,6 +1717,90 @@ mod tests {
             .map(|s| s.hybrid_error_rms_mm)
             .collect();
         (last.iter().map(|x| x * x).sum::<f64>() / last.len() as f64).sqrt()
+    }
+
+    /// Back and forth along one axis at constant acceleration (Klipper's motion law):
+    /// `n` moves of 20 to 60 mm at 200 mm/s and 20 000 mm/s², with short rests.
+    fn trapezoid_moves(n: usize) -> Vec<f64> {
+        let (a, v_max, ts) = (20_000.0, 200.0, 1e-3);
+        let mut r = vec![0.0; 100];
+        let mut x = 0.0f64;
+        for i in 0..n {
+            let len = 20.0 + 40.0 * ((i as f64 * 0.77).sin() * 0.5 + 0.5);
+            let dir = if i % 2 == 0 { 1.0 } else { -1.0 };
+            let (mut s, mut v) = (0.0f64, 0.0f64);
+            while s < len {
+                let brake = v * v / (2.0 * a) >= len - s;
+                v = if brake {
+                    (v - a * ts).max(0.0)
+                } else {
+                    (v + a * ts).min(v_max)
+                };
+                if v == 0.0 {
+                    break;
+                }
+                s = (s + v * ts).min(len);
+                r.push(x + dir * s);
+            }
+            x += dir * s;
+            r.extend(std::iter::repeat_n(x, 30));
+        }
+        r.extend(std::iter::repeat_n(x, 300));
+        r
+    }
+
+    #[test]
+    fn the_data_driven_model_learns_a_mode_the_physics_model_has_5_percent_off() {
+        // The K1 Max's x axis (0.6 kg, 58 Hz, 5 %) as the controllers know it; the printer
+        // rings 5 % lower or higher. The learnt model corrects it: the hybrid controller
+        // tracks far better than standard FBF on the same, printer-derived, B-splines.
+        let model = crate::profile::AxisModel {
+            mass_kg: 0.6,
+            damping_kg_s: 21.87,
+            stiffness_kg_s2: 79683.0,
+        };
+        let r = trapezoid_moves(60);
+        let cfg = FbfConfig {
+            degree: 1,
+            knot_spacing: 5,
+            window: 200,
+            batch: 20,
+        };
+        for scale in [0.95, 1.05] {
+            let plant = crate::profile::MotionAxis {
+                model: crate::profile::AxisModel {
+                    damping_kg_s: model.damping_kg_s * scale,
+                    stiffness_kg_s2: model.stiffness_kg_s2 * scale * scale,
+                    ..model
+                },
+                limits: crate::profile::Profile::default_profile().axes.x.limits,
+                effects: Vec::new(),
+            };
+            let run = |c| {
+                let run = crate::control::track::run_axis(
+                    &r,
+                    &model,
+                    &plant,
+                    1e-3,
+                    c,
+                    crate::model::SimOptions::default(),
+                )
+                .unwrap();
+                crate::control::track::error_um(&r, &run.output).0
+            };
+            let fbs = run(crate::control::track::Controller::Fbs(FbfConfig {
+                batch: 100,
+                ..cfg
+            }));
+            let hybrid = run(crate::control::track::Controller::Hybrid(
+                cfg,
+                HybridConfig::improved(),
+            ));
+            assert!(
+                hybrid < 0.5 * fbs,
+                "mode ×{scale}: hybrid {hybrid:.2} µm, fbs {fbs:.2} µm"
+            );
+        }
     }
 
     #[test]

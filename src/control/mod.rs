@@ -4,6 +4,7 @@
 pub mod fbs;
 pub mod hybrid;
 pub mod paper;
+pub mod settings;
 pub mod shaper;
 pub mod stream;
 pub mod track;

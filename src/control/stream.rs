@@ -20,7 +20,7 @@
 use std::collections::VecDeque;
 use std::sync::{mpsc, Arc};
 
-use super::fbs::{FbfBasis, StandardFbf};
+use super::fbs::{FbfBasis, Hold, StandardFbf};
 use super::hybrid::{HybridFbf, Measured};
 use super::shaper::InputShaper;
 use super::track::{Controller, TrackError};
@@ -104,6 +104,8 @@ pub const PIPELINE_DEPTH: usize = 4;
 struct AxisJob {
     axis: Option<AxisLoop>,
     refs: Vec<f64>,
+    /// Hold ranges relative to `refs[0]`.
+    holds: Vec<(i64, i64)>,
     batches: usize,
     window: usize,
     batch: usize,
@@ -141,7 +143,14 @@ impl AxisWorker {
                     let mut cmd = Vec::with_capacity(job.batches * job.batch);
                     if job.batches > 0 {
                         let axis = held.as_mut().expect("the axis loop came with a job");
-                        axis.run(&job.refs, job.batches, job.window, job.batch, &mut cmd);
+                        axis.run(
+                            &job.refs,
+                            &job.holds,
+                            job.batches,
+                            job.window,
+                            job.batch,
+                            &mut cmd,
+                        );
                     }
                     let axis = if job.give_back { held.take() } else { None };
                     if finished.send(AxisDone { cmd, axis }).is_err() {
@@ -222,6 +231,7 @@ impl Pipeline {
         &mut self,
         axes: Option<[AxisLoop; 2]>,
         refs: [Vec<f64>; 2],
+        holds: &[(i64, i64)],
         (batches, window, batch): (usize, usize, usize),
         give_back: bool,
     ) {
@@ -230,6 +240,7 @@ impl Pipeline {
             w.send(AxisJob {
                 axis: axis.take(),
                 refs,
+                holds: holds.to_vec(),
                 batches,
                 window,
                 batch,
@@ -261,11 +272,126 @@ impl Pipeline {
     }
 }
 
+/// Where the command of both axes must stand still: ranges of chunk samples (inclusive),
+/// in order — the firmware runs an extruder-only or z-only move there.
+#[derive(Debug, Clone, Default)]
+struct HoldRanges(VecDeque<(u64, u64)>);
+
+impl HoldRanges {
+    fn add(&mut self, from: u64, to: u64) {
+        match self.0.back_mut() {
+            Some(last) if from <= last.1 + 1 => last.1 = last.1.max(to),
+            _ => self.0.push_back((from, to)),
+        }
+    }
+
+    /// The ranges meeting samples `start..start + len`, relative to `start` (a range that
+    /// began before has a negative start).
+    fn within(&self, start: u64, len: usize) -> Vec<(i64, i64)> {
+        let end = start + len as u64;
+        self.0
+            .iter()
+            .filter(|(f, t)| *t >= start && *f < end)
+            .map(|&(f, t)| (f as i64 - start as i64, t as i64 - start as i64))
+            .collect()
+    }
+
+    /// Forgets ranges that end before sample `before`.
+    fn prune(&mut self, before: u64) {
+        while self.0.front().is_some_and(|r| r.1 < before) {
+            self.0.pop_front();
+        }
+    }
+}
+
+/// How one axis stands in a hold that runs on past its last applied batch: the value it
+/// stands at.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct HoldState {
+    value: Option<f64>,
+}
+
+impl HoldState {
+    /// The holds of a window from ranges relative to its start. `start` is the position the
+    /// machine rests at when this is a chunk's first window (a hold from its first sample
+    /// stands there: the machine has not moved yet).
+    fn window(&self, ranges: &[(i64, i64)], window: usize, start: Option<f64>) -> Vec<Hold> {
+        let mut holds: Vec<Hold> = ranges
+            .iter()
+            .filter(|(_, t)| *t >= 0)
+            .map(|&(f, t)| Hold {
+                from: f.max(0) as usize,
+                to: (t as usize).min(window - 1),
+                value: match (f, start) {
+                    (f, _) if f < 0 => self.value,
+                    (0, Some(r0)) => Some(r0),
+                    _ => None,
+                },
+            })
+            .collect();
+        // A chunk's first window models the axis at rest in equilibrium with the first
+        // command sample, whatever it is; with a hold ahead the solve could start the
+        // command away from where the machine stands: it starts there.
+        if let (Some(r0), Some(first)) = (start, holds.first()) {
+            if first.from > 0 {
+                holds.insert(
+                    0,
+                    Hold {
+                        from: 0,
+                        to: 0,
+                        value: Some(r0),
+                    },
+                );
+            }
+        }
+        holds
+    }
+
+    /// Makes a batch's commands stand still over the ranges (relative to the batch start):
+    /// at the value the command had where the hold began. Returns whether anything changed.
+    fn apply(&mut self, ranges: &[(i64, i64)], cmd: &mut [f64]) -> bool {
+        let n = cmd.len() as i64;
+        let mut changed = false;
+        let mut next = None;
+        for &(f, t) in ranges {
+            if t < 0 || f >= n {
+                continue;
+            }
+            let c = if f < 0 {
+                self.value.unwrap_or(cmd[0])
+            } else {
+                cmd[f as usize]
+            };
+            for u in &mut cmd[f.max(0) as usize..=(t.min(n - 1) as usize)] {
+                if *u != c {
+                    *u = c;
+                    changed = true;
+                }
+            }
+            if t >= n {
+                next = Some(c);
+            }
+        }
+        self.value = next;
+        changed
+    }
+}
+
+/// Hold ranges relative to batch `i` of a block whose ranges are relative to its start.
+fn shifted(ranges: &[(i64, i64)], by: usize) -> Vec<(i64, i64)> {
+    ranges
+        .iter()
+        .map(|&(f, t)| (f - by as i64, t - by as i64))
+        .collect()
+}
+
 /// A two-axis (x, y) streaming controller.
 pub struct StreamShaper {
     kind: Kind,
     /// Reference samples waiting for their command.
     pending: VecDeque<[f64; 2]>,
+    /// Chunk index of `pending[0]` (the padding after a chunk's end counts on).
+    pending_base: u64,
     /// Samples pushed in the current chunk.
     chunk_samples: u64,
     /// The settle threshold of tails (mm).
@@ -278,6 +404,8 @@ pub struct StreamShaper {
     range: [(f64, f64); 2],
     /// What the travel range cost, per axis.
     range_limits: RangeLimits,
+    /// Where the command must stand still (holds), in chunk samples.
+    holds: HoldRanges,
 }
 
 /// Compensation given up at the edges of the travel range, per axis `[x, y]`.
@@ -304,11 +432,14 @@ enum Kind {
         next: i64,
         /// Chunk index of `history[0]`.
         base: i64,
+        /// The command of each axis while it stands in a hold.
+        held: [Option<f64>; 2],
     },
     Fbs {
         ctl: [StandardFbf; 2],
         window: usize,
         batch: usize,
+        hold: [HoldState; 2],
     },
     Hybrid {
         /// The axis loops; `None` while the pipeline's workers hold them.
@@ -348,28 +479,34 @@ struct AxisLoop {
     /// Scratch buffers of one batch.
     cmd: Vec<f64>,
     measured: Vec<f64>,
+    /// How the axis stands in a hold running on past the last batch.
+    hold: HoldState,
 }
 
 impl AxisLoop {
-    /// The commands of one batch for the window reference `window_ref`, kept inside the
-    /// travel range (the controller told what is really applied).
-    fn command(&mut self, window_ref: &[f64]) -> &[f64] {
-        self.ctl.next_batch(window_ref, &mut self.cmd);
-        if limit_axis_to_range(
+    /// The commands of one batch for the window reference `window_ref`, standing still over
+    /// the hold ranges (relative to the window start) and kept inside the travel range
+    /// (the controller told what is really applied).
+    fn command(&mut self, window_ref: &[f64], holds: &[(i64, i64)]) -> &[f64] {
+        let start = self.ctl.is_first_window().then(|| window_ref[0]);
+        let h = self.hold.window(holds, window_ref.len(), start);
+        self.ctl.next_batch_holding(window_ref, &h, &mut self.cmd);
+        let limited = limit_axis_to_range(
             self.range,
             &mut self.cmd,
             window_ref,
             &mut self.limited_samples,
             &mut self.limited_max_mm,
-        ) {
+        );
+        if self.hold.apply(holds, &mut self.cmd) | limited {
             self.ctl.override_batch(&self.cmd);
         }
         &self.cmd
     }
 
     /// One whole batch on this axis' own printer (or the model's own predictions).
-    fn batch(&mut self, window_ref: &[f64], out: &mut Vec<f64>) {
-        self.command(window_ref);
+    fn batch(&mut self, window_ref: &[f64], holds: &[(i64, i64)], out: &mut Vec<f64>) {
+        self.command(window_ref, holds);
         self.measured.clear();
         match &mut self.plant {
             Some(plant) => {
@@ -391,17 +528,19 @@ impl AxisLoop {
     }
 
     /// `batches` batches over `refs` (this axis' pending reference): batch i shapes the
-    /// window starting at sample i·N_p.
+    /// window starting at sample i·N_p. `holds` are relative to `refs[0]`.
     fn run(
         &mut self,
         refs: &[f64],
+        holds: &[(i64, i64)],
         batches: usize,
         window: usize,
         batch: usize,
         out: &mut Vec<f64>,
     ) {
         for i in 0..batches {
-            self.batch(&refs[i * batch..i * batch + window], out);
+            let h = shifted(holds, i * batch);
+            self.batch(&refs[i * batch..i * batch + window], &h, out);
         }
     }
 }
@@ -439,14 +578,14 @@ impl StreamShaper {
     /// `settle_mm` is how close the command must come to the final rest value before a
     /// chunk's tail ends.
     pub fn new(
-        controller: Controller,
+        controllers: [Controller; 2],
         model: &Profile,
         plant: &Profile,
         sim: SimOptions,
         settle_mm: f64,
     ) -> Result<StreamShaper, TrackError> {
         Self::build(
-            controller,
+            controllers,
             model,
             plant,
             sim,
@@ -458,7 +597,7 @@ impl StreamShaper {
     /// [`StreamShaper::new`] with the hybrid loop's axes run as `mode` says (a printer
     /// with coupled axes always runs in lockstep).
     fn build(
-        controller: Controller,
+        controllers: [Controller; 2],
         model: &Profile,
         plant: &Profile,
         sim: SimOptions,
@@ -467,7 +606,21 @@ impl StreamShaper {
     ) -> Result<StreamShaper, TrackError> {
         let ts_s = model.sample_time_s;
         let axes = [&model.axes.x.model, &model.axes.y.model];
-        let kind = match controller {
+        // Both axes run the same kind of controller, the same windows and batches (their
+        // knot spacings may differ).
+        let cfgs = controllers.map(|c| match c {
+            Controller::Fbs(cfg) | Controller::Hybrid(cfg, _) => Some(cfg),
+            _ => None,
+        });
+        if let [Some(x), Some(y)] = cfgs {
+            assert_eq!(
+                (x.window, x.batch),
+                (y.window, y.batch),
+                "both axes run the same windows and batches"
+            );
+        }
+        let cfg_of = |a: usize| cfgs[a].expect("an FBF controller on both axes");
+        let kind = match controllers[0] {
             Controller::None => Kind::None,
             Controller::Shaper(k) => Self::shaper_kind(
                 &[
@@ -479,10 +632,11 @@ impl StreamShaper {
             ),
             Controller::Fbs(cfg) => Kind::Fbs {
                 ctl: std::array::from_fn(|a| {
-                    StandardFbf::new(Arc::new(FbfBasis::new(axes[a], ts_s, cfg)))
+                    StandardFbf::new(Arc::new(FbfBasis::new(axes[a], ts_s, cfg_of(a))))
                 }),
                 window: cfg.window,
                 batch: cfg.batch,
+                hold: Default::default(),
             },
             Controller::Hybrid(cfg, hcfg) => {
                 let lim = [&model.axes.x.limits, &model.axes.y.limits];
@@ -504,7 +658,10 @@ impl StreamShaper {
                     pipeline: None,
                     ready: Vec::new(),
                     axes: Some(Box::new(std::array::from_fn(|a| AxisLoop {
-                        ctl: HybridFbf::new(Arc::new(FbfBasis::new(axes[a], ts_s, cfg)), hcfg),
+                        ctl: HybridFbf::new(
+                            Arc::new(FbfBasis::new(axes[a], ts_s, cfg_of(a))),
+                            hcfg,
+                        ),
                         plant: plants.next().flatten(),
                         plant_started: false,
                         range: (lim[a].position_min_mm, lim[a].position_max_mm),
@@ -512,6 +669,7 @@ impl StreamShaper {
                         limited_max_mm: 0.0,
                         cmd: Vec::with_capacity(cfg.batch),
                         measured: Vec::with_capacity(cfg.batch),
+                        hold: HoldState::default(),
                     }))),
                     coupled,
                     coupled_started: false,
@@ -525,6 +683,7 @@ impl StreamShaper {
         Ok(StreamShaper {
             kind,
             pending: VecDeque::new(),
+            pending_base: 0,
             chunk_samples: 0,
             settle_mm,
             last_seen: None,
@@ -532,6 +691,7 @@ impl StreamShaper {
             ts_s,
             range: std::array::from_fn(|a| (lim[a].position_min_mm, lim[a].position_max_mm)),
             range_limits: RangeLimits::default(),
+            holds: HoldRanges::default(),
         })
     }
 
@@ -542,6 +702,7 @@ impl StreamShaper {
         StreamShaper {
             kind: Self::shaper_kind(shapers, ts_s, centred),
             pending: VecDeque::new(),
+            pending_base: 0,
             chunk_samples: 0,
             settle_mm: 1e-6,
             last_seen: None,
@@ -549,6 +710,7 @@ impl StreamShaper {
             ts_s,
             range: [(f64::NEG_INFINITY, f64::INFINITY); 2],
             range_limits: RangeLimits::default(),
+            holds: HoldRanges::default(),
         }
     }
 
@@ -592,6 +754,7 @@ impl StreamShaper {
             behind,
             next: 0,
             base: 0,
+            held: [None; 2],
         }
     }
 
@@ -709,7 +872,7 @@ impl StreamShaper {
         else {
             return;
         };
-        pipe.send(None, Default::default(), (0, *window, *batch), true);
+        pipe.send(None, Default::default(), &[], (0, *window, *batch), true);
         let back = pipe
             .receive(0, ready)
             .expect("the workers give the axis loops back");
@@ -857,7 +1020,11 @@ impl StreamShaper {
         let len = (available - 1) * batch + window;
         let refs: [Vec<f64>; 2] =
             std::array::from_fn(|a| self.pending.iter().take(len).map(|r| r[a]).collect());
+        let start = self.pending_start();
+        let holds = self.holds.within(start, len);
         self.pending.drain(..available * batch);
+        self.pending_base += (available * batch) as u64;
+        self.holds.prune(self.pending_start());
         if mode == AxisMode::Pipelined && !finishing {
             let Kind::Hybrid {
                 axes,
@@ -880,7 +1047,7 @@ impl StreamShaper {
             }
             if let Some(pipe) = pipeline {
                 let carry = axes.take().map(|b| *b);
-                pipe.send(carry, refs, (available, window, batch), false);
+                pipe.send(carry, refs, &holds, (available, window, batch), false);
                 pipe.receive(PIPELINE_DEPTH, ready);
                 return;
             }
@@ -894,8 +1061,8 @@ impl StreamShaper {
         let [cx, cy] = &mut cmd;
         both(
             available * batch >= PARALLEL_MIN_SAMPLES,
-            || lx.run(&refs[0], available, window, batch, cx),
-            || ly.run(&refs[1], available, window, batch, cy),
+            || lx.run(&refs[0], &holds, available, window, batch, cx),
+            || ly.run(&refs[1], &holds, available, window, batch, cy),
         );
         ready.extend(cmd[0].iter().zip(&cmd[1]).map(|(&x, &y)| [x, y]));
     }
@@ -1016,25 +1183,36 @@ impl StreamShaper {
 
     fn restart(&mut self) {
         self.pending.clear();
+        self.pending_base = 0;
         self.chunk_samples = 0;
+        self.holds = HoldRanges::default();
         match &mut self.kind {
             Kind::None => {}
             Kind::Shaper {
                 history,
                 next,
                 base,
+                held,
                 ..
             } => {
                 history.clear();
                 *next = 0;
                 *base = 0;
+                *held = [None; 2];
             }
-            Kind::Fbs { ctl, .. } => ctl.iter_mut().for_each(StandardFbf::restart),
-            Kind::Hybrid { axes, .. } => axes
-                .as_deref_mut()
-                .expect("landed")
-                .iter_mut()
-                .for_each(|l| l.ctl.restart()),
+            Kind::Fbs { ctl, hold, .. } => {
+                ctl.iter_mut().for_each(StandardFbf::restart);
+                *hold = Default::default();
+            }
+            Kind::Hybrid { axes, .. } => {
+                axes.as_deref_mut()
+                    .expect("landed")
+                    .iter_mut()
+                    .for_each(|l| {
+                        l.ctl.restart();
+                        l.hold = HoldState::default();
+                    })
+            }
         }
     }
 
@@ -1050,17 +1228,24 @@ impl StreamShaper {
         let refs: [Vec<f64>; 2] =
             std::array::from_fn(|a| self.pending.iter().take(window).map(|r| r[a]).collect());
         let mut cmd: [Vec<f64>; 2] = [Vec::with_capacity(batch), Vec::with_capacity(batch)];
-        if let Kind::Fbs { ctl, .. } = &mut self.kind {
+        let holds = self.holds.within(self.pending_start(), window);
+        if let Kind::Fbs { ctl, hold, .. } = &mut self.kind {
             // A standard-FBF batch is a few microseconds: never worth a second thread.
-            ctl[0].next_batch(&refs[0], &mut cmd[0]);
-            ctl[1].next_batch(&refs[1], &mut cmd[1]);
-            // Inside the travel range, and the controllers told what is really applied.
-            if self.limit_to_range(&mut cmd, &refs) {
-                let Kind::Fbs { ctl, .. } = &mut self.kind else {
-                    unreachable!()
-                };
-                ctl[0].override_batch(&cmd[0]);
-                ctl[1].override_batch(&cmd[1]);
+            for a in 0..2 {
+                let start = ctl[a].is_first_window().then(|| refs[a][0]);
+                let h = hold[a].window(&holds, window, start);
+                ctl[a].next_batch_holding(&refs[a], &h, &mut cmd[a]);
+            }
+            // Inside the travel range, standing still over the holds, and the controllers
+            // told what is really applied.
+            let limited = self.limit_to_range(&mut cmd, &refs);
+            let Kind::Fbs { ctl, hold, .. } = &mut self.kind else {
+                unreachable!()
+            };
+            for a in 0..2 {
+                if hold[a].apply(&holds, &mut cmd[a]) | limited {
+                    ctl[a].override_batch(&cmd[a]);
+                }
             }
         }
         // The hybrid controller learns from the coupled printer running what is applied.
@@ -1072,7 +1257,7 @@ impl StreamShaper {
         } = &mut self.kind
         {
             for (a, l) in axes.iter_mut().enumerate() {
-                cmd[a].extend_from_slice(l.command(&refs[a]));
+                cmd[a].extend_from_slice(l.command(&refs[a], &holds));
             }
             let mut measured: [Vec<f64>; 2] =
                 [Vec::with_capacity(batch), Vec::with_capacity(batch)];
@@ -1095,6 +1280,28 @@ impl StreamShaper {
         }
         out.extend(cmd[0].iter().zip(&cmd[1]).map(|(&x, &y)| [x, y]));
         self.pending.drain(..batch);
+        self.pending_base += batch as u64;
+        self.holds.prune(self.pending_start());
+    }
+
+    /// Chunk index of the first pending reference sample.
+    fn pending_start(&self) -> u64 {
+        self.pending_base
+    }
+
+    /// The command must stand still over `len` samples starting `offset` samples after the
+    /// next one pushed (negative: before it) — a hold: the firmware runs an extruder-only or
+    /// z-only move there. Register it before pushing its samples, at most a batch after
+    /// its first one (the batches that meet it are still to come then).
+    pub fn hold(&mut self, offset: i64, len: usize) {
+        if len == 0 {
+            return;
+        }
+        let from = self.chunk_samples as i64 + offset;
+        let to = from + len as i64 - 1;
+        if to >= 0 {
+            self.holds.add(from.max(0) as u64, to as u64);
+        }
     }
 
     fn shaper_push(&mut self, r: [f64; 2]) {
@@ -1103,8 +1310,10 @@ impl StreamShaper {
         }
     }
 
-    /// Produces every command whose look-ahead is available.
+    /// Produces every command whose look-ahead is available; over a hold, each axis stands
+    /// at the value it had where the hold began.
     fn shaper_drain(&mut self, out: &mut Vec<[f64; 2]>) {
+        let StreamShaper { kind, holds, .. } = self;
         let Kind::Shaper {
             history,
             taps,
@@ -1112,8 +1321,8 @@ impl StreamShaper {
             behind,
             next,
             base,
-            ..
-        } = &mut self.kind
+            held,
+        } = kind
         else {
             return;
         };
@@ -1132,8 +1341,23 @@ impl StreamShaper {
                     *ua += amp * ((1.0 - frac) * at(j, a) + frac * at(j + 1, a));
                 }
             }
+            let in_hold = holds
+                .0
+                .iter()
+                .any(|&(f, t)| (f as i64..=t as i64).contains(&k));
+            for (ua, h) in u.iter_mut().zip(held.iter_mut()) {
+                *h = if in_hold {
+                    Some(*h.get_or_insert(*ua))
+                } else {
+                    None
+                };
+                if let Some(c) = h {
+                    *ua = *c;
+                }
+            }
             out.push(u);
             *next += 1;
+            holds.prune(*next as u64);
             // Keep `behind` samples of history before the next command (never drop the
             // first sample while it is still the rest value before the chunk).
             while *base < *next - *behind - 1 && history.len() > 1 {
@@ -1152,7 +1376,8 @@ mod tests {
 
     fn stream(controller: Controller, r: &[f64]) -> (Vec<[f64; 2]>, Vec<[f64; 2]>) {
         let p = Profile::paper_profile();
-        let mut s = StreamShaper::new(controller, &p, &p, SimOptions::default(), 1e-5).unwrap();
+        let mut s =
+            StreamShaper::new([controller; 2], &p, &p, SimOptions::default(), 1e-5).unwrap();
         let mut out = Vec::new();
         for &x in r {
             s.push([x, 0.5 * x], &mut out);
@@ -1236,7 +1461,8 @@ mod tests {
         p.axes.x.limits.position_max_mm = hi;
         let c = Controller::from_name("hybrid").unwrap();
         let run = |mode: AxisMode| {
-            let mut s = StreamShaper::build(c, &p, &p, SimOptions::default(), 1e-5, mode).unwrap();
+            let mut s =
+                StreamShaper::build([c; 2], &p, &p, SimOptions::default(), 1e-5, mode).unwrap();
             let (mut out, mut tail) = (Vec::new(), Vec::new());
             for (k, &v) in r.iter().enumerate() {
                 s.push(v, &mut out);
@@ -1269,7 +1495,8 @@ mod tests {
         let p = Profile::paper_profile();
         let c = Controller::from_name("hybrid").unwrap();
         let run = |mode: AxisMode, query: bool| {
-            let mut s = StreamShaper::build(c, &p, &p, SimOptions::default(), 1e-5, mode).unwrap();
+            let mut s =
+                StreamShaper::build([c; 2], &p, &p, SimOptions::default(), 1e-5, mode).unwrap();
             let (mut out, mut tail) = (Vec::new(), Vec::new());
             let mut most_owed = 0;
             for (k, &v) in r.iter().enumerate() {
@@ -1303,7 +1530,7 @@ mod tests {
             coefficient: 0.02,
         });
         let c = Controller::from_name("hybrid").unwrap();
-        let mut s = StreamShaper::new(c, &p, &p, SimOptions::default(), 1e-5).unwrap();
+        let mut s = StreamShaper::new([c; 2], &p, &p, SimOptions::default(), 1e-5).unwrap();
         let ch = Channels {
             cmd: [true, true],
             pos: [true, true],
@@ -1346,5 +1573,115 @@ mod tests {
         assert!(!tail.is_empty());
         assert_eq!(*tail.last().unwrap(), [5.0, 2.5]);
         assert!(tail.len() < 1000);
+    }
+
+    /// A move, a rest of `rest` samples, a hold of `hold` samples inside it from `at`, then
+    /// another move: (reference, hold start, hold length).
+    fn hold_case(rest: usize, at: usize, hold: usize) -> (Vec<f64>, usize, usize) {
+        let smooth = |k: usize, n: usize, a: f64, b: f64| {
+            let x = k as f64 / n as f64;
+            a + (b - a) * x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
+        };
+        let mut r = vec![0.0; 50];
+        r.extend((0..150).map(|k| smooth(k, 150, 0.0, 10.0)));
+        let start = r.len() + at;
+        r.extend(std::iter::repeat_n(10.0, rest));
+        r.extend((0..150).map(|k| smooth(k, 150, 10.0, 25.0)));
+        r.extend(std::iter::repeat_n(25.0, 400));
+        (r, start, hold)
+    }
+
+    #[test]
+    fn every_controller_stands_still_over_a_hold_and_plans_around_it() {
+        // Printers with a fast mode: the K1 Max profile's x (58 Hz), its own settings.
+        let p = Profile::from_file(std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/machine-profiles/creality-k1-max.json"
+        )))
+        .unwrap();
+        let (r, at, len) = hold_case(80, 10, 60);
+        for name in ["none", "zv", "fbs", "hybrid"] {
+            let c = Controller::for_printer(name, &p).unwrap();
+            let mut s = StreamShaper::new(c, &p, &p, SimOptions::default(), 1e-6).unwrap();
+            let mut out = Vec::new();
+            for (k, &v) in r.iter().enumerate() {
+                if k == at {
+                    s.hold(0, len);
+                }
+                s.push([v, 0.0], &mut out);
+            }
+            let mut tail = Vec::new();
+            s.finish_chunk(&mut out, &mut tail);
+            assert_eq!(out.len(), r.len(), "{name}");
+            let held = out[at][0];
+            for (k, u) in out.iter().enumerate().skip(at).take(len) {
+                assert_eq!(u[0], held, "{name}: sample {k} moves during the hold");
+            }
+            // The controllers settled the move before the hold: the axis is where it
+            // should be while the firmware holds it still.
+            assert!((held - 10.0).abs() < 0.01, "{name}: holds at {held}");
+            if name == "fbs" || name == "hybrid" {
+                // And the axis follows the path on both sides of it.
+                let mut axis =
+                    VirtualAxis::new(&p.axes.x, p.sample_time_s, SimOptions::default()).unwrap();
+                let cmd: Vec<f64> = out.iter().map(|u| u[0]).collect();
+                let y = axis.simulate(&cmd).unwrap();
+                let (rms, _) = crate::control::track::error_um(&r, &y);
+                assert!(rms < 5.0, "{name}: {rms} µm");
+            }
+        }
+    }
+
+    #[test]
+    fn a_hold_the_solve_does_not_know_of_would_let_the_axis_ring() {
+        // The same hold applied after the fact (the command frozen where it was, as the
+        // firmware does with a move it was not planned for) against planned around: the
+        // planned hold leaves far less error after it.
+        let p = Profile::from_file(std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/machine-profiles/creality-k1-max.json"
+        )))
+        .unwrap();
+        // A constant-acceleration move (Klipper's law: 20 m/s², 100 mm/s) and a hold right
+        // where it stops: the command is still moving there.
+        let mut r = vec![0.0; 50];
+        let (mut x, mut v) = (0.0f64, 0.0f64);
+        for k in 0..120 {
+            let a = match k {
+                0..5 => 20_000.0,
+                5..115 => 0.0,
+                _ => -20_000.0,
+            };
+            v += a * 1e-3;
+            x += v * 1e-3;
+            r.push(x);
+        }
+        let (at, len) = (r.len(), 60);
+        r.extend(std::iter::repeat_n(x, 500));
+        let c = Controller::for_printer("fbs", &p).unwrap();
+        let run = |planned: bool| {
+            let mut s = StreamShaper::new(c, &p, &p, SimOptions::default(), 1e-6).unwrap();
+            let mut out = Vec::new();
+            for (k, &v) in r.iter().enumerate() {
+                if k == at && planned {
+                    s.hold(0, len);
+                }
+                s.push([v, 0.0], &mut out);
+            }
+            let mut tail = Vec::new();
+            s.finish_chunk(&mut out, &mut tail);
+            let mut cmd: Vec<f64> = out.iter().map(|u| u[0]).collect();
+            let c0 = cmd[at];
+            cmd[at..at + len].fill(c0);
+            let mut axis =
+                VirtualAxis::new(&p.axes.x, p.sample_time_s, SimOptions::default()).unwrap();
+            let y = axis.simulate(&cmd).unwrap();
+            crate::control::track::error_um(&r[at + len..], &y[at + len..]).0
+        };
+        let (planned, frozen) = (run(true), run(false));
+        assert!(
+            planned < 0.5 * frozen,
+            "planned {planned} µm, frozen {frozen} µm"
+        );
     }
 }

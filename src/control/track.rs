@@ -39,13 +39,15 @@ impl Controller {
         }
     }
 
-    /// From a command-line name: `none`, `fbs`, `hybrid` (the improved controller),
-    /// `hybrid-paper` (the paper's), or a shaper (`zv`, `mzv`, `zvd`, `ei`, `2hump_ei`,
-    /// `3hump_ei`).
+    /// From a command-line name, with settings that do not depend on a printer: `none`,
+    /// `fbs`/`fbs-paper` (the paper's standard FBF), `hybrid` (the improved controller on
+    /// the paper's B-splines with N_p = 20), `hybrid-paper` (the paper's), or a shaper
+    /// (`zv`, `mzv`, `zvd`, `ei`, `2hump_ei`, `3hump_ei`). What a printer runs is
+    /// [`Controller::for_printer`].
     pub fn from_name(name: &str) -> Option<Controller> {
         match name {
             "none" => Some(Controller::None),
-            "fbs" => Some(Controller::Fbs(FbfConfig::default())),
+            "fbs" | "fbs-paper" => Some(Controller::Fbs(FbfConfig::default())),
             "hybrid" => Some(Controller::Hybrid(
                 HybridConfig::improved_fbf(),
                 HybridConfig::improved(),
@@ -58,12 +60,28 @@ impl Controller {
         }
     }
 
-    /// Every controller name accepted by [`Controller::from_name`].
+    /// Every controller name accepted by [`Controller::from_name`] and
+    /// [`Controller::for_printer`].
     pub fn names() -> Vec<&'static str> {
         let mut v = vec!["none"];
         v.extend(ShaperKind::ALL.iter().map(|k| k.name()));
-        v.extend(["fbs", "hybrid-paper", "hybrid"]);
+        v.extend(["fbs", "fbs-paper", "hybrid-paper", "hybrid"]);
         v
+    }
+
+    /// The controller `name` with its settings for each axis `[x, y]` of `profile`: `fbs`
+    /// and `hybrid` from the printer ([`super::settings::printer_configs`]), `fbs-paper`
+    /// and `hybrid-paper` the paper's (degree 5, knots every 10 samples, N_w = 200,
+    /// N_p = 100), shapers and `none` alike on both axes.
+    pub fn for_printer(name: &str, profile: &Profile) -> Option<[Controller; 2]> {
+        use super::settings::{printer_configs, FBS_BATCH_S, HYBRID_BATCH_S};
+        Some(match name {
+            "fbs" => printer_configs(profile, FBS_BATCH_S).map(Controller::Fbs),
+            "fbs-paper" => [Controller::Fbs(FbfConfig::default()); 2],
+            "hybrid" => printer_configs(profile, HYBRID_BATCH_S)
+                .map(|c| Controller::Hybrid(c, HybridConfig::improved())),
+            other => [Controller::from_name(other)?; 2],
+        })
     }
 }
 
@@ -183,7 +201,7 @@ pub fn run_axes(
     control: &Profile,
     plant: &Profile,
     ts_s: f64,
-    controller: Controller,
+    controllers: [Controller; 2],
     sim: SimOptions,
 ) -> Result<[Option<AxisRun>; 2], TrackError> {
     let models = [control.axes.x.model, control.axes.y.model];
@@ -192,13 +210,13 @@ pub fn run_axes(
         let plants = [&plant.axes.x, &plant.axes.y];
         let run = |i: usize| -> Result<Option<AxisRun>, TrackError> {
             references[i]
-                .map(|r| run_axis(r, &models[i], plants[i], ts_s, controller, sim))
+                .map(|r| run_axis(r, &models[i], plants[i], ts_s, controllers[i], sim))
                 .transpose()
         };
         let (x, y) = rayon::join(|| run(0), || run(1));
         return Ok([x?, y?]);
     }
-    run_coupled(references, &models, printer, ts_s, controller)
+    run_coupled(references, &models, printer, ts_s, controllers)
 }
 
 /// Both axes through one coupled printer, batch by batch. An axis without a reference is
@@ -208,7 +226,7 @@ fn run_coupled(
     models: &[AxisModel; 2],
     mut printer: VirtualPrinter,
     ts_s: f64,
-    controller: Controller,
+    controllers: [Controller; 2],
 ) -> Result<[Option<AxisRun>; 2], TrackError> {
     let n = references
         .iter()
@@ -221,10 +239,12 @@ fn run_coupled(
         references[0].unwrap_or(&held),
         references[1].unwrap_or(&held),
     ];
-    let Controller::Hybrid(cfg, hcfg) = controller else {
+    let (Controller::Hybrid(cfg, hcfg), Controller::Hybrid(cfg_y, _)) =
+        (controllers[0], controllers[1])
+    else {
         let cmd = [
-            open_loop_command(refs[0], &models[0], ts_s, controller)?,
-            open_loop_command(refs[1], &models[1], ts_s, controller)?,
+            open_loop_command(refs[0], &models[0], ts_s, controllers[0])?,
+            open_loop_command(refs[1], &models[1], ts_s, controllers[1])?,
         ];
         let pairs: Vec<[f64; 2]> = (0..n).map(|k| [cmd[0][k], cmd[1][k]]).collect();
         let out = printer.simulate(&pairs)?;
@@ -239,7 +259,15 @@ fn run_coupled(
             references[1].map(|_| mk(1, cy)),
         ]);
     };
-    let mut ctls = models.map(|m| HybridFbf::new(Arc::new(FbfBasis::new(&m, ts_s, cfg)), hcfg));
+    assert_eq!(
+        (cfg.window, cfg.batch),
+        (cfg_y.window, cfg_y.batch),
+        "both axes run the same windows and batches"
+    );
+    let cfgs = [cfg, cfg_y];
+    let mut ctls: [HybridFbf; 2] = std::array::from_fn(|a| {
+        HybridFbf::new(Arc::new(FbfBasis::new(&models[a], ts_s, cfgs[a])), hcfg)
+    });
     let mut command = [Vec::with_capacity(n), Vec::with_capacity(n)];
     let mut output = [Vec::with_capacity(n), Vec::with_capacity(n)];
     let mut window = [vec![0.0; cfg.window], vec![0.0; cfg.window]];
