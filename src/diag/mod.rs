@@ -247,7 +247,14 @@ pub fn profile_with_findings(base: &serde_json::Value, d: &Diagnosis) -> serde_j
             .or_insert_with(|| serde_json::Value::Array(Vec::new()));
         if let Some(list) = effects.as_array_mut() {
             for f in &a.findings {
-                list.push(f.as_effect.to_json());
+                // Where it came from: whether a measurement saw its static forces
+                // (`Profile::effect_source`).
+                let mut e = f.as_effect.to_json();
+                e["source"] = serde_json::json!({
+                    "recording": d.recording,
+                    "channel": a.channel,
+                });
+                list.push(e);
             }
         }
     }

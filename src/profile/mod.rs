@@ -318,6 +318,53 @@ pub struct FirmwareShaper {
     pub damping_ratio: f64,
 }
 
+/// Factor on the profile's x/y acceleration limit of the acceleration a shaped file sets in
+/// the firmware. The shaped command is piecewise linear in time (`control::settings`): the
+/// firmware ramps between its segments' feedrates at this acceleration, and a ramp of
+/// Δv takes Δv/A, bending the command's corner in time by about Δv²/(8A). At the
+/// profile's own acceleration a 5 ms knot spacing makes Δv = a·5 ms, and the ramps would
+/// fill a quarter of every segment; at 16× they take a sixty-fourth and shift the
+/// command by a few micrometres (docs/SHAPING.md, "Firmware acceleration"). The motion's own
+/// acceleration stays the command's; only the short ramps between segments are this fast
+/// (a 100 mm/s change in 0.3 ms at 20000 mm/s² × 16 moves the motor 14 µm).
+pub const SHAPED_ACCELERATION_FACTOR: f64 = 16.0;
+
+/// Where an effect of a profile came from (its `source`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum EffectSource {
+    /// Fitted from a recording with a position channel (which sees static forces).
+    Position(String),
+    /// Fitted from a recording of accelerations only (blind to static forces).
+    Acceleration(String),
+    /// From a calibration.
+    Calibration(String),
+    /// From a publication.
+    Published(String),
+    /// No source: typed in.
+    TypedIn,
+}
+
+impl EffectSource {
+    /// Whether the static forces of the effect were seen by what it came from.
+    pub fn sees_static(&self) -> bool {
+        matches!(
+            self,
+            EffectSource::Position(_) | EffectSource::Calibration(_) | EffectSource::Published(_)
+        )
+    }
+
+    /// In words.
+    pub fn describe(&self) -> String {
+        match self {
+            EffectSource::Position(r) => format!("recording {r}, position channel"),
+            EffectSource::Acceleration(r) => format!("recording {r}, accelerations only"),
+            EffectSource::Calibration(t) => format!("calibration: {t}"),
+            EffectSource::Published(t) => format!("published: {t}"),
+            EffectSource::TypedIn => "typed in, no source".into(),
+        }
+    }
+}
+
 /// The x/y limits a shaped file sets in the firmware.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ShapedLimits {
@@ -331,9 +378,9 @@ pub struct ShapedLimits {
 
 impl FirmwareSettings {
     /// The limits to set for shaped motion: the profile's `firmware` values, or by default
-    /// 1.5× the fastest x/y velocity limit, 4× the largest x/y acceleration limit (an FBF
-    /// command accelerates harder than the path it pre-compensates) and 2× the planner's
-    /// square-corner velocity (5 mm/s when it has none).
+    /// 1.5× the fastest x/y velocity limit, [`SHAPED_ACCELERATION_FACTOR`]× the largest x/y
+    /// acceleration limit and 2× the planner's square-corner velocity (5 mm/s when it has
+    /// none).
     pub fn shaped_limits(&self, axes: &Axes, planner: &PlannerSettings) -> ShapedLimits {
         let v = axes.x.limits.velocity_mm_s.max(axes.y.limits.velocity_mm_s);
         let a = axes
@@ -343,7 +390,9 @@ impl FirmwareSettings {
             .max(axes.y.limits.acceleration_mm_s2);
         ShapedLimits {
             velocity_mm_s: self.max_velocity_mm_s.unwrap_or(1.5 * v),
-            acceleration_mm_s2: self.max_acceleration_mm_s2.unwrap_or(4.0 * a),
+            acceleration_mm_s2: self
+                .max_acceleration_mm_s2
+                .unwrap_or(SHAPED_ACCELERATION_FACTOR * a),
             corner_velocity_mm_s: self
                 .corner_velocity_mm_s
                 .unwrap_or(2.0 * planner.square_corner_velocity_mm_s.unwrap_or(5.0)),
@@ -488,6 +537,83 @@ impl Profile {
             extruder,
             raw,
         })
+    }
+
+    /// Where effect `i` of axis `axis` (0 = x, 1 = y) came from, as its `source` says:
+    /// `{"recording": FILE, "channel": "pos"|"acc"|"pos+acc"}` (written by `diagnose
+    /// --write-profile`), `{"published": TEXT}`, `{"calibration": TEXT}`; none given: typed
+    /// in.
+    pub fn effect_source(&self, axis: usize, i: usize) -> EffectSource {
+        let name = ["x", "y"][axis.min(1)];
+        let Some(src) = self
+            .raw
+            .pointer(&format!("/axes/{name}/effects/{i}/source"))
+        else {
+            return EffectSource::TypedIn;
+        };
+        let text = |k: &str| src.get(k).and_then(|v| v.as_str()).map(str::to_owned);
+        if let Some(t) = text("published") {
+            return EffectSource::Published(t);
+        }
+        if let Some(t) = text("calibration") {
+            return EffectSource::Calibration(t);
+        }
+        match (text("recording"), text("channel")) {
+            (Some(r), Some(c)) if c.contains("pos") => EffectSource::Position(r),
+            (Some(r), _) => EffectSource::Acceleration(r),
+            _ => EffectSource::TypedIn,
+        }
+    }
+
+    /// This profile with only the effects whose static forces a measurement could see
+    /// (a position channel, a calibration, a publication: [`EffectSource::sees_static`]) —
+    /// what the controllers compensate by default — and the ones left out, as
+    /// `axis: effect (source)`.
+    pub fn with_observable_effects(&self) -> (Profile, Vec<String>) {
+        let mut p = self.clone();
+        let mut dropped = Vec::new();
+        for (a, axis) in [&mut p.axes.x, &mut p.axes.y].into_iter().enumerate() {
+            let mut kept = Vec::new();
+            for (i, e) in axis.effects.iter().enumerate() {
+                let src = self.effect_source(a, i);
+                if src.sees_static() {
+                    kept.push(*e);
+                } else {
+                    dropped.push(format!(
+                        "{}: {} ({})",
+                        ["x", "y"][a],
+                        e.name(),
+                        src.describe()
+                    ));
+                }
+            }
+            axis.effects = kept;
+        }
+        (p, dropped)
+    }
+
+    /// The effects kept by [`Profile::with_observable_effects`] in words, grouped by
+    /// source: `x: cable_stiffness, y: cable_stiffness (published: …)`; empty if none.
+    pub fn observable_effects(&self) -> String {
+        let mut groups: Vec<(String, Vec<String>)> = Vec::new();
+        for (a, axis) in [&self.axes.x, &self.axes.y].into_iter().enumerate() {
+            for (i, e) in axis.effects.iter().enumerate() {
+                let src = self.effect_source(a, i);
+                if !src.sees_static() {
+                    continue;
+                }
+                let what = format!("{}: {}", ["x", "y"][a], e.name());
+                match groups.iter_mut().find(|g| g.0 == src.describe()) {
+                    Some(g) => g.1.push(what),
+                    None => groups.push((src.describe(), vec![what])),
+                }
+            }
+        }
+        groups
+            .iter()
+            .map(|(src, es)| format!("{} ({src})", es.join(", ")))
+            .collect::<Vec<_>>()
+            .join("; ")
     }
 
     /// The JSON of this profile with `effects` of x and y replaced by the ones held here
@@ -830,31 +956,11 @@ mod tests {
             assert_eq!(axis.limits.acceleration_mm_s2, 3000.0);
             assert_eq!(axis.limits.jerk_mm_s3, 1e6);
             assert!(!axis.limits.has_travel_range());
-            // Every effect over the whole travel (300 mm, 250 mm/s) is a few tenths of a
-            // newton at most, so the static deflection it causes is micrometres.
-            let k = axis.model.stiffness_kg_s2;
-            let mut static_mn = 0.0;
-            for e in &axis.effects {
-                let f_mn = match *e {
-                    Effect::CoulombFriction { force } => {
-                        static_mn += force;
-                        force
-                    }
-                    Effect::QuadraticDrag { coefficient } => coefficient * 250.0 * 250.0,
-                    Effect::CableStiffness { coefficient } => {
-                        static_mn += coefficient * 300.0 * 300.0;
-                        coefficient * 300.0 * 300.0
-                    }
-                    ref other => panic!("unexpected effect {other:?}"),
-                };
-                assert!((100.0..=400.0).contains(&f_mn), "{e:?}: {f_mn} mN");
-            }
-            // Static deflection (friction plus the cable at 300 mm): mN / (kg/s²) = mm.
-            let deflection_um = 1e3 * static_mn / k;
-            assert!((2.0..=15.0).contains(&deflection_um), "{deflection_um} µm");
+            // Only measured physics is shipped: no published measurement gives forces
+            // for a printer like this, so it has none.
+            assert!(axis.effects.is_empty(), "{:?}", axis.effects);
         }
-        assert_eq!(x.effects.len(), 3);
-        assert_eq!(y.effects.len(), 3);
+
         assert_eq!(p.planner.motion_law, MotionLaw::SCurve);
         assert!(!p.axes.z.has_travel_range());
     }
@@ -924,7 +1030,12 @@ mod tests {
 
     #[test]
     fn unknown_effect_names_the_path() {
-        let text = default_with(|v| v["axes"]["x"]["effects"][1]["effect"] = "magic".into());
+        let text = default_with(|v| {
+            v["axes"]["x"]["effects"] = serde_json::json!([
+                {"effect": "coulomb_friction", "parameters": {"force": 100.0}},
+                {"effect": "magic", "parameters": {}}
+            ])
+        });
         let err = parse(&text).unwrap_err().to_string();
         assert!(
             err.starts_with("p.json: axes.x.effects[1].effect: unknown effect 'magic'"),
