@@ -103,6 +103,21 @@ fn printer_cfg(p: &Profile) -> String {
     s += "[heater_bed]\nheater_pin: gpio16\nsensor_type: EPCOS 100K B57560G104F\n\
           sensor_pin: analog1\ncontrol: watermark\nmin_temp: 0\nmax_temp: 130\n\n";
     s += "[fan]\npin: gpio17\n\n[force_move]\nenable_force_move: True\n\n";
+    // The firmware's own input shaper, as the profile says the printer has it.
+    if let Some(axes) = &p.firmware.input_shaper {
+        let mut section = String::new();
+        for (a, sh) in ["x", "y"].iter().zip(axes) {
+            if let Some(sh) = sh {
+                section += &format!(
+                    "shaper_type_{a}: {}\nshaper_freq_{a}: {}\ndamping_ratio_{a}: {}\n",
+                    sh.kind, sh.frequency_hz, sh.damping_ratio
+                );
+            }
+        }
+        if !section.is_empty() {
+            s += &format!("[input_shaper]\n{section}\n");
+        }
+    }
     s += &format!(
         "[gcode_arcs]\nresolution: {}\n\n[exclude_object]\n\n[display_status]\n\n",
         p.firmware.arc_resolution_mm
@@ -126,12 +141,22 @@ fn printer_cfg(p: &Profile) -> String {
 
 /// Klipper's print time at its exit, or the tail of its log.
 fn run_klipper(k: &Klipper, dir: &Path, cfg: &str, gcode: &str) -> Result<f64, String> {
+    run_klipper_responses(k, dir, cfg, gcode).map(|(t, _)| t)
+}
+
+/// [`run_klipper`] and klippy.log, which holds what Klipper answered (one line each).
+fn run_klipper_responses(
+    k: &Klipper,
+    dir: &Path,
+    cfg: &str,
+    gcode: &str,
+) -> Result<(f64, String), String> {
     let cfg_path = dir.join("printer.cfg");
     let gcode_path = dir.join("batch.gcode");
     let log = dir.join("klippy.log");
     std::fs::write(&cfg_path, cfg).unwrap();
     std::fs::write(&gcode_path, gcode).unwrap();
-    let status = Process::new(&k.python)
+    let run = Process::new(&k.python)
         .arg(k.dir.join("klippy/klippy.py"))
         .arg(&cfg_path)
         .arg("-i")
@@ -142,9 +167,13 @@ fn run_klipper(k: &Klipper, dir: &Path, cfg: &str, gcode: &str) -> Result<f64, S
         .arg(k.dir.join("out/klipper.dict"))
         .arg("-l")
         .arg(&log)
-        .status()
+        .output()
         .expect("klippy runs");
+    let status = run.status;
     let text = std::fs::read_to_string(&log).unwrap_or_default();
+    // In batch mode Klipper's answers to commands reach only its log (respond_info logs
+    // every message; the input file takes no output).
+    let responses = text.clone();
     let tail = || {
         let lines: Vec<&str> = text.lines().collect();
         lines[lines.len().saturating_sub(30)..].join("\n")
@@ -157,7 +186,8 @@ fn run_klipper(k: &Klipper, dir: &Path, cfg: &str, gcode: &str) -> Result<f64, S
         .filter_map(|l| l.split("Exiting (print time ").nth(1))
         .filter_map(|r| r.split('s').next()?.parse::<f64>().ok())
         .next_back();
-    t.ok_or_else(|| format!("no print time in klippy.log:\n{}", tail()))
+    t.map(|t| (t, responses))
+        .ok_or_else(|| format!("no print time in klippy.log:\n{}", tail()))
 }
 
 /// Our emulation of Klipper's batch host on the same prepared file: its move span.
@@ -254,4 +284,75 @@ fn bambustudio_on_the_k1_max() {
         &root().join("machine-profiles/creality-k1-max.json"),
         "fbs",
     );
+}
+
+#[test]
+fn the_firmwares_own_shaper_is_off_for_the_shaped_motion_and_back_after() {
+    // The K1 Max as it ships: Klipper's [input_shaper] on (here MZV at 58 Hz on x, EI at
+    // 42 Hz on y, in the profile's firmware.input_shaper). The shaped file switches it off
+    // before its first segment and restores it after its last line: Klipper answers every
+    // SET_INPUT_SHAPER with the values in force.
+    let Some(k) = klipper() else {
+        eprintln!("skipped: set HFBF_KLIPPER_DIR to a Klipper clone with out/klipper.dict");
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let mut v: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(root().join("machine-profiles/creality-k1-max.json")).unwrap(),
+    )
+    .unwrap();
+    v["firmware"]["input_shaper"] = serde_json::json!({
+        "x": {"type": "mzv", "frequency_hz": 58.0, "damping_ratio": 0.1},
+        "y": {"type": "ei", "frequency_hz": 42.0, "damping_ratio": 0.1}
+    });
+    let profile = dir.path().join("k1-shaped.json");
+    std::fs::write(&profile, v.to_string()).unwrap();
+    let p = Profile::from_file(&profile).unwrap();
+    let file = root().join("tests/data/gcode/superslicer-2.3.56_klipper.gcode");
+    let shaped = dir.path().join("shaped.gcode");
+    Command::cargo_bin("hfbf-gcode")
+        .unwrap()
+        .arg(&file)
+        .arg("-o")
+        .arg(&shaped)
+        .arg("--profile")
+        .arg(&profile)
+        .arg("-q")
+        .assert()
+        .success();
+    let text = std::fs::read_to_string(&shaped).unwrap();
+    let prepared = common::prepare_for_batch(&text);
+    let (_, responses) = run_klipper_responses(&k, dir.path(), &printer_cfg(&p), &prepared)
+        .unwrap_or_else(|e| panic!("shaped: {e}"));
+    let freqs: Vec<&str> = responses
+        .lines()
+        .filter(|l| l.contains("shaper_type_") && l.contains("shaper_freq_"))
+        .collect();
+    println!("{}", freqs.join("\n"));
+    assert_eq!(
+        freqs.len(),
+        4,
+        "off (x, y) once, restored (x, y) once: {freqs:?}"
+    );
+    assert!(freqs[0].contains("shaper_type_x:mzv shaper_freq_x:0.000"));
+    assert!(freqs[1].contains("shaper_type_y:ei shaper_freq_y:0.000"));
+    assert!(freqs[2].contains("shaper_type_x:mzv shaper_freq_x:58.000"));
+    assert!(freqs[3].contains("shaper_type_y:ei shaper_freq_y:42.000"));
+    // Off before the first shaped segment, restored after the last.
+    let lines: Vec<&str> = text.lines().collect();
+    let off = lines
+        .iter()
+        .position(|l| l.starts_with("SET_INPUT_SHAPER"))
+        .unwrap();
+    let on = lines
+        .iter()
+        .rposition(|l| l.starts_with("SET_INPUT_SHAPER"))
+        .unwrap();
+    let first = lines
+        .iter()
+        .position(|l| l.starts_with("G1 X") || l.starts_with("G1 Y"));
+    let last = lines
+        .iter()
+        .rposition(|l| l.starts_with("G1 X") || l.starts_with("G1 Y"));
+    assert!(off < first.unwrap() && on > last.unwrap());
 }

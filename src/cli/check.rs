@@ -49,6 +49,12 @@ fn figures(r: &super::shape::ShapeReport) -> BTreeMap<String, f64> {
         ("x_max_error_um".into(), s.axes.x.max_error_um),
         ("y_max_error_um".into(), s.axes.y.max_error_um),
         ("printing_rms_error_um".into(), s.printing.rms_error_um),
+        ("contour_rms_um".into(), s.contour.rms_um),
+        ("contour_p99_um".into(), s.contour.p99_um),
+        (
+            "contour_rms_vs_firmware_shaper".into(),
+            r.versus_firmware_shaper.contour_rms_ratio,
+        ),
         ("duration_s".into(), s.duration_s),
         ("segments".into(), r.segments.segments as f64),
     ])

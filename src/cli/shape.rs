@@ -19,9 +19,10 @@ use crate::plan::firmware::{HostStats, HostTiming};
 use crate::plan::Law;
 use crate::profile::Profile;
 use crate::report::sim::{
-    firmware_shaper_peer, simulate_original, simulate_pair, PeerReport, ReportError, RunReport,
+    firmware_shaper_peer, profile_firmware_shapers, simulate_as_written, simulate_commands,
+    simulate_original, simulate_pair, PeerReport, ReportError, RunReport,
 };
-use crate::shape::{shape_reader_with, ShapeError, ShapeOptions, ShapeStats};
+use crate::shape::{ErrorByCause, ShapeError, ShapeOptions, ShapeStats};
 use crate::verify::{self, Severity};
 
 /// Options shared by every shaping command.
@@ -54,15 +55,23 @@ pub struct ShapeSettings {
     /// compensation of static errors reached 3.4 mm on the shared real files.
     #[arg(long, value_name = "MM", default_value_t = 5.0)]
     pub max_deviation: f64,
-    /// Largest distance between the emitted segments and the shaped command (mm).
-    #[arg(long, value_name = "MM", default_value_t = 0.001)]
+    /// Largest distance between the emitted segments and the shaped command (mm); the
+    /// firmware's byte budget widens it where the command is dense.
+    #[arg(long, value_name = "MM", default_value_t = crate::shape::DEFAULT_TOLERANCE_MM)]
     pub tolerance: f64,
-    /// Rest the x/y command keeps around each retraction, unretraction or prime (ms, at
-    /// most the move's own time): the command settles there and holds still at its
-    /// quietest instant while the extruder moves, as written. Extra print time where the
-    /// command moves. [default: half the period of the slower axis' mode, 5 to 40 ms]
+    /// Rest the x/y command gets to settle before a retraction, unretraction, prime or z
+    /// move where the path has just stopped (ms): the firmware keeps x/y still during such
+    /// a move, and the controllers plan the command to stand still there. Extra print time,
+    /// at most 1 % of it. [default: a quarter of the slower axis' mode period, 5 to 20 ms]
     #[arg(long, value_name = "MS")]
     pub hold_rest_ms: Option<f64>,
+    /// The firmware's own input shaper (the profile's firmware.input_shaper): `off`
+    /// switches it off for the shaped motion and restores it at the end (the shaped
+    /// command is the shaping: shaped twice, the compensation is undone); `keep` leaves
+    /// it on, and the controllers and the report include it.
+    #[arg(long, value_name = "MODE", default_value = "off",
+          value_parser = clap::builder::PossibleValuesParser::new(["off", "keep"]))]
+    pub firmware_shaper: String,
     /// No progress bar and no warnings on stderr.
     #[arg(short, long)]
     pub quiet: bool,
@@ -126,6 +135,16 @@ pub struct ShapeReport {
     pub firmware_shaper: PeerReport,
     /// The shaped file against that peer: contour error while printing.
     pub versus_firmware_shaper: VersusPeer,
+    /// What the firmware's own shaper does to the shaped file in the simulation: `off`
+    /// (the file turns it off), `kept` (`--firmware-shaper keep`: the virtual printer
+    /// applies the profile's `firmware.input_shaper` to the shaped motion; the
+    /// controllers do not model it), `none` (kept, but the profile names no shaper) or
+    /// `unknown` (the profile does not say; simulated without).
+    pub shaped_file_firmware_shaper: String,
+    /// Where the static offset the shaped command holds (`shaped.axes.*.static_offset`)
+    /// comes from: the measured effects compensated, the recording trained on, or the
+    /// printer given as `--plant`.
+    pub static_offset_source: String,
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub compare: Vec<CompareRow>,
     pub settings: ReportSettings,
@@ -191,8 +210,17 @@ pub struct ReportSettings {
 /// Everything a shaping run needs, resolved.
 pub struct Job {
     pub model: Profile,
+    /// The virtual printer the report simulates: `--plant`, or the profile with all its
+    /// effects.
     pub plant: Profile,
-    pub controller: Controller,
+    /// The virtual printer the hybrid controller learns from: `--plant`, or the profile
+    /// with only the effects whose static forces a measurement saw
+    /// ([`Profile::with_observable_effects`]).
+    pub controller_plant: Profile,
+    /// Where a static offset the shaping holds comes from, in words.
+    pub static_source: String,
+    /// Of the x and y axes.
+    pub controller: [Controller; 2],
     pub controller_name: String,
     pub tolerance_mm: f64,
     pub quiet: bool,
@@ -200,16 +228,46 @@ pub struct Job {
     /// A Klipper raw --recording, read and aligned with its printed G-code.
     pub klipper_log: Option<(Channels, Vec<Row>)>,
     pub max_deviation_mm: f64,
-    pub hold_rest_s: f64,
+    /// Rest before holds (s), see [`crate::shape::ShapeOptions::settle_s`].
+    pub settle_s: f64,
+    /// The firmware's own input shaper.
+    pub firmware_shaper: crate::shape::FirmwareShaperMode,
 }
 
 impl Job {
     /// `input`: the file being shaped (the default printed G-code of a Klipper log).
     pub fn from_settings(s: &ShapeSettings, input: Option<&Path>) -> anyhow::Result<Job> {
         let model = super::load_profile(s.profile.as_deref())?;
-        let plant = match &s.plant {
-            Some(p) => Profile::from_file(p)?,
-            None => model.clone(),
+        let (plant, controller_plant, static_source) = match &s.plant {
+            Some(p) => {
+                let plant = Profile::from_file(p)?;
+                let effects = plant.axes.x.effects.len() + plant.axes.y.effects.len();
+                let what = if effects > 0 {
+                    format!(
+                        "the effects of --plant {} (given as the printer)",
+                        p.display()
+                    )
+                } else {
+                    "none: the printer (--plant) has no static force".into()
+                };
+                (plant.clone(), plant, what)
+            }
+            None => {
+                let (observable, dropped) = model.with_observable_effects();
+                if !dropped.is_empty() && !s.quiet {
+                    eprintln!(
+                        "note: no measurement saw the static forces of the profile's {}: simulated in the report, not compensated (fit them from a recording with a position channel, hfbf-gcode diagnose --write-profile, or give the printer as --plant to compensate them)",
+                        dropped.join(", ")
+                    );
+                }
+                let kept = model.observable_effects();
+                let what = if kept.is_empty() {
+                    "none: no measured static force".into()
+                } else {
+                    format!("the profile's {kept}")
+                };
+                (model.clone(), observable, what)
+            }
         };
         if !(s.max_deviation.is_finite() && s.max_deviation > 0.0) {
             anyhow::bail!(
@@ -228,8 +286,11 @@ impl Job {
                 anyhow::bail!("--hold-rest-ms must be from 0 to 1000 ms, got {ms}");
             }
         }
-        let controller = Controller::from_name(&s.controller).expect("validated by clap");
-        if s.recording.is_some() && !matches!(controller, Controller::Hybrid(..)) {
+        let settle_s = s
+            .hold_rest_ms
+            .map_or_else(|| crate::shape::default_settle_s(&model), |ms| ms * 1e-3);
+        let controller = Controller::for_printer(&s.controller, &model).expect("validated by clap");
+        if s.recording.is_some() && !matches!(controller[0], Controller::Hybrid(..)) {
             anyhow::bail!(
                 "--recording trains the hybrid controller; --controller {} does not learn",
                 s.controller
@@ -246,12 +307,18 @@ impl Job {
             }
             _ => None,
         };
-        let hold_rest_s = s
-            .hold_rest_ms
-            .map_or_else(|| crate::shape::default_hold_rest_s(&model), |ms| ms * 1e-3);
+        let static_source = match &s.recording {
+            Some(r) => format!(
+                "the recording {} (static errors learnt only from a position channel)",
+                r.display()
+            ),
+            None => static_source,
+        };
         Ok(Job {
             model,
             plant,
+            controller_plant,
+            static_source,
             controller,
             controller_name: s.controller.clone(),
             tolerance_mm: s.tolerance,
@@ -259,7 +326,12 @@ impl Job {
             recording: s.recording.clone(),
             klipper_log,
             max_deviation_mm: s.max_deviation,
-            hold_rest_s,
+            settle_s,
+            firmware_shaper: if s.firmware_shaper == "keep" {
+                crate::shape::FirmwareShaperMode::Keep
+            } else {
+                crate::shape::FirmwareShaperMode::Off
+            },
         })
     }
 }
@@ -369,8 +441,14 @@ pub fn shape_file(
     }
     let mut out = AtomicFile::create(dest)?;
     let mut map = tempfile::tempfile().context("cannot create a temporary file")?;
+    // The planned command beside its reference, for the report's error by cause.
+    let mut trace = if want_report {
+        Some(tempfile::tempfile().context("cannot create a temporary file")?)
+    } else {
+        None
+    };
     let pb = progress_bar(input, job.quiet);
-    let stats = if job.controller == Controller::None {
+    let mut stats = if job.controller[0] == Controller::None {
         // Byte-identical: copy, after checking the input plans.
         let check = crate::plan::plan_reader(
             BufReader::new(open_input(input)?),
@@ -389,25 +467,29 @@ pub fn shape_file(
         }
     } else {
         let recording = job.recording.clone();
-        let attempt = |controller: Controller,
+        let attempt = |controllers: [Controller; 2],
                        out: &mut AtomicFile,
-                       map: &mut std::fs::File|
+                       map: &mut std::fs::File,
+                       trace: Option<&mut std::fs::File>|
          -> Result<ShapeStats, ShapeError> {
             let opts = ShapeOptions {
-                controller,
+                controllers,
                 tolerance_mm: job.tolerance_mm,
                 sim,
                 max_deviation_mm: job.max_deviation_mm,
-                hold_rest_s: job.hold_rest_s,
+                settle_s: job.settle_s,
+                firmware_shaper: job.firmware_shaper,
             };
             let mut map_w = std::io::BufWriter::new(map);
-            let stats = shape_reader_with(
+            let mut trace_w = trace.map(std::io::BufWriter::new);
+            let stats = crate::shape::shape_reader_traced(
                 BufReader::with_capacity(1 << 20, std::fs::File::open(input)?),
                 &job.model,
-                &job.plant,
+                &job.controller_plant,
                 &opts,
                 out,
                 &mut map_w,
+                trace_w.as_mut().map(|w| w as &mut dyn Write),
                 |b| {
                     if let Some(pb) = &pb {
                         pb.set_position(b)
@@ -426,12 +508,15 @@ pub fn shape_file(
                 },
             )?;
             map_w.flush()?;
+            if let Some(w) = &mut trace_w {
+                w.flush()?;
+            }
             Ok(stats)
         };
-        let stats = match attempt(job.controller, &mut out, &mut map) {
+        let stats = match attempt(job.controller, &mut out, &mut map, trace.as_mut()) {
             Err(ShapeError::Diverged {
                 line, deviation_mm, ..
-            }) if matches!(job.controller, Controller::Hybrid(..)) => {
+            }) if matches!(job.controller[0], Controller::Hybrid(..)) => {
                 // Never write a command that has left the path: start again with standard
                 // FBF, which has no learnt model to go wrong.
                 if !job.quiet {
@@ -444,8 +529,16 @@ pub fn shape_file(
                 }
                 out = AtomicFile::create(dest)?;
                 map = tempfile::tempfile().context("cannot create a temporary file")?;
-                let mut s = attempt(Controller::Fbs(Default::default()), &mut out, &mut map)
-                    .map_err(|e| map_shape_error(input, e))?;
+                if trace.is_some() {
+                    trace = Some(tempfile::tempfile().context("cannot create a temporary file")?);
+                }
+                let mut s = attempt(
+                    Controller::for_printer("fbs", &job.model).expect("known"),
+                    &mut out,
+                    &mut map,
+                    trace.as_mut(),
+                )
+                .map_err(|e| map_shape_error(input, e))?;
                 s.fallback_from = Some(job.controller_name.clone());
                 s
             }
@@ -471,7 +564,7 @@ pub fn shape_file(
         pb.finish_and_clear();
     }
     out.flush()?;
-    if job.controller != Controller::None {
+    if job.controller[0] != Controller::None {
         // The firmware must take what was written: nothing it refuses, and nothing of ours
         // it would slow down (lines copied from the input may be slowed as in the original,
         // where the planner already accounts for it).
@@ -493,7 +586,15 @@ pub fn shape_file(
     }
     let report = if want_report {
         let expected = (stats.original_duration_s / ts) as u64;
-        let (original, shaped) = if job.controller == Controller::None {
+        // Left on (`--firmware-shaper keep`), the firmware's shaper shapes the shaped file
+        // too: the virtual printer applies it.
+        let kept = match job.firmware_shaper {
+            crate::shape::FirmwareShaperMode::Keep if job.controller[0] != Controller::None => {
+                profile_firmware_shapers(&job.model).map_err(|e| map_report_error(input, e))?
+            }
+            _ => None,
+        };
+        let (original, shaped) = if job.controller[0] == Controller::None {
             let r = simulate_original(
                 BufReader::new(open_input(input)?),
                 &job.model,
@@ -506,7 +607,7 @@ pub fn shape_file(
         } else {
             map.rewind()?;
             let shaped_path = out.temp_path().to_path_buf();
-            simulate_pair(
+            let pair = simulate_pair(
                 BufReader::with_capacity(1 << 20, open_input(input)?),
                 BufReader::with_capacity(1 << 20, open_input(&shaped_path)?),
                 BufReader::new(&mut map),
@@ -515,9 +616,34 @@ pub fn shape_file(
                 Law::firmware(&job.model, HostTiming::Batch),
                 &job.plant,
                 sim,
+                kept.as_ref(),
                 expected,
             )
-            .map_err(|e| map_report_error(&shaped_path, e))?
+            .map_err(|e| map_report_error(&shaped_path, e))?;
+            // Where the accuracy goes between the planned command and the printer: the
+            // command itself, the file executed exactly as written, the firmware's run.
+            map.rewind()?;
+            let written = simulate_as_written(
+                BufReader::with_capacity(1 << 20, open_input(input)?),
+                BufReader::with_capacity(1 << 20, open_input(&shaped_path)?),
+                BufReader::new(&mut map),
+                &job.model,
+                &job.plant,
+                sim,
+                expected,
+            )
+            .map_err(|e| map_report_error(&shaped_path, e))?;
+            if let Some(t) = &mut trace {
+                t.rewind()?;
+                let command = simulate_commands(BufReader::new(t), &job.plant, sim)
+                    .map_err(|e| map_report_error(input, e))?;
+                stats.error_by_cause = Some(ErrorByCause::from_stages(
+                    command,
+                    written.contour,
+                    pair.1.contour,
+                ));
+            }
+            pair
         };
         let peer = firmware_shaper_peer(
             || {
@@ -548,7 +674,7 @@ pub fn shape_file(
             Discard,
         )
         .map_err(|e| plan_error(input, e))?;
-        let unshaped = job.controller == Controller::None;
+        let unshaped = job.controller[0] == Controller::None;
         let (command_s, shaped_s, shaped_host) = if unshaped {
             // The file written is the input itself.
             (
@@ -591,6 +717,14 @@ pub fn shape_file(
             firmware,
             firmware_shaper: peer,
             versus_firmware_shaper: versus,
+            shaped_file_firmware_shaper: match (job.firmware_shaper, &kept) {
+                (_, _) if job.model.firmware.input_shaper.is_none() => "unknown",
+                (crate::shape::FirmwareShaperMode::Off, _) => "off",
+                (crate::shape::FirmwareShaperMode::Keep, Some(_)) => "kept",
+                (crate::shape::FirmwareShaperMode::Keep, None) => "none",
+            }
+            .into(),
+            static_offset_source: job.static_source.clone(),
             compare: rows,
             settings: ReportSettings {
                 profile: job.model.name.clone(),
@@ -612,7 +746,7 @@ pub fn shape_file(
                 stats.lines_in
             );
         }
-        if !job.quiet && job.controller != Controller::None {
+        if !job.quiet && job.controller[0] != Controller::None {
             eprintln!(
                 "warning: {}: no G0/G1/G2/G3 move in x or y among its {commands} commands: nothing was shaped, the output is the input as written (is this the slicer's G-code of a print?)",
                 input.display()
@@ -620,6 +754,17 @@ pub fn shape_file(
         }
     }
     out.commit()?;
+    if !job.quiet && job.controller[0] != Controller::None && stats.firmware_shaper == "unknown" {
+        let off = match job.model.firmware.flavor {
+            crate::profile::Flavor::Klipper => "SET_INPUT_SHAPER SHAPER_FREQ_X=0 SHAPER_FREQ_Y=0",
+            crate::profile::Flavor::Marlin => "M593 F0",
+            crate::profile::Flavor::RepRap => "M593 P\"none\"",
+        };
+        eprintln!(
+            "warning: the profile ({}) does not say whether the firmware shapes its own motion (firmware.input_shaper): if it does, switch it off for this print ({off}) or the shaped motion is shaped twice; with firmware.input_shaper in the profile the file does it and restores the settings at the end",
+            job.model.name
+        );
+    }
     if !job.quiet && stats.peak_segments_per_s as f64 > stats.max_segments_per_s {
         eprintln!(
             "warning: {}: up to {} segments per second (mean {:.0}), above the firmware's {} (profile firmware.max_segments_per_s); raise --tolerance or check the firmware keeps up",
@@ -683,14 +828,17 @@ fn compare_rows(job: &Job, input: &Path) -> anyhow::Result<Vec<CompareRow>> {
             let other = Job {
                 model: job.model.clone(),
                 plant: job.plant.clone(),
-                controller: Controller::from_name(name).expect("known"),
+                controller_plant: job.controller_plant.clone(),
+                static_source: job.static_source.clone(),
+                controller: Controller::for_printer(name, &job.model).expect("known"),
                 controller_name: name.to_string(),
                 tolerance_mm: job.tolerance_mm,
                 quiet: true,
                 recording: None,
                 klipper_log: None,
                 max_deviation_mm: job.max_deviation_mm,
-                hold_rest_s: job.hold_rest_s,
+                settle_s: job.settle_s,
+                firmware_shaper: job.firmware_shaper,
             };
             let dest = dir.path().join(format!("{name}.gcode"));
             let (_, r) = shape_file(&other, input, &dest, true, false)?;
@@ -780,9 +928,14 @@ pub fn html_page(file: &str, r: &ShapeReport) -> anyhow::Result<String> {
         compare,
         ts_s: r.settings.sample_time_s,
         peer: Some((peer_words(&r.firmware_shaper), &r.firmware_shaper.run)),
+        static_source: &r.static_offset_source,
     })
     .map_err(|e| anyhow::anyhow!("drawing the HTML report: {e}"))
 }
+
+/// A static offset the shaped command holds larger than this (µm) is said in the summary
+/// line with where it comes from.
+const STATIC_OFFSET_NOTE_UM: f64 = 20.0;
 
 /// The peer's shapers in words: `zv 58.0 Hz (x), zv 42.0 Hz (y), as in the profile`.
 fn peer_words(p: &PeerReport) -> String {
@@ -833,12 +986,18 @@ fn summary_line(path: &Path, s: &ShapeStats, r: Option<&ShapeReport>) -> String 
             r.versus_firmware_shaper.contour_rms_ratio,
             r.versus_firmware_shaper.contour_p99_ratio,
         ));
+        if r.shaped_file_firmware_shaper == "kept" {
+            t.push_str("; the firmware's own shaper kept on: simulated on the shaped file too");
+        }
         if let (Some(ox), Some(oy)) = (r.shaped.axes.x.static_offset, r.shaped.axes.y.static_offset)
         {
             t.push_str(&format!(
                 "; static offset compensated x ≤ {:.1} µm (RMS {:.1}), y ≤ {:.1} µm (RMS {:.1})",
                 ox.max_um, ox.rms_um, oy.max_um, oy.rms_um
             ));
+            if ox.max_um.max(oy.max_um) > STATIC_OFFSET_NOTE_UM {
+                t.push_str(&format!(", from {}", r.static_offset_source));
+            }
         }
     }
     t

@@ -38,6 +38,8 @@ pub struct HtmlInput<'a> {
     /// The peer: the original with the firmware's own input shaper, its settings in words
     /// and its run.
     pub peer: Option<(String, &'a RunReport)>,
+    /// Where the static offset the shaped command holds comes from, in words.
+    pub static_source: &'a str,
 }
 
 const BLUE: RGBColor = RGBColor(0x1f, 0x77, 0xb4);
@@ -145,7 +147,7 @@ pub fn report_html(inp: &HtmlInput) -> Result<String, String> {
             c.max_um
         );
     }
-    h.push_str("</table>\n<h2>Static offset and vibration, per axis</h2>\n<p>Each error split by two moving averages of two periods of the slowest mode: the static part (offsets against cable, friction and drag forces, slow lag) and the vibration part (the rest). The static offset compensated is the shaped command's departure from the path, filtered the same way.</p>\n<table><tr><th></th><th>original static RMS / max</th><th>original vibration RMS / max</th><th>shaped static RMS / max</th><th>shaped vibration RMS / max</th><th>static offset compensated RMS / max</th></tr>\n");
+    let _ = write!(h, "</table>\n<h2>Static offset and vibration, per axis</h2>\n<p>Each error split by two moving averages of two periods of the slowest mode: the static part (offsets against cable, friction and drag forces, slow lag) and the vibration part (the rest). The static offset compensated is the shaped command's departure from the path, filtered the same way; it comes from {}.</p>\n<table><tr><th></th><th>original static RMS / max</th><th>original vibration RMS / max</th><th>shaped static RMS / max</th><th>shaped vibration RMS / max</th><th>static offset compensated RMS / max</th></tr>\n", esc(inp.static_source));
     for (name, a, b) in [("x", &o.axes.x, &s.axes.x), ("y", &o.axes.y, &s.axes.y)] {
         let pair = |e: ErrorStats| format!("{:.2} / {:.1}", e.rms_error_um, e.max_error_um);
         let offset = b.static_offset.map_or("—".to_string(), |c| {

@@ -684,6 +684,18 @@ fn plan_stream<R: BufRead>(
     input: R,
     profile: &Profile,
     law: Law,
+    each: impl FnMut(&PlanItem, &[Sample], &mut Annotations) -> Result<(), PlanError>,
+) -> Result<Planned, PlanError> {
+    plan_stream_with(input, profile, law, true, each)
+}
+
+/// [`plan_stream`]; `file_limits` false ignores the file's own limit commands (the
+/// profile's limits hold throughout).
+fn plan_stream_with<R: BufRead>(
+    input: R,
+    profile: &Profile,
+    law: Law,
+    file_limits: bool,
     mut each: impl FnMut(&PlanItem, &[Sample], &mut Annotations) -> Result<(), PlanError>,
 ) -> Result<Planned, PlanError> {
     let mut interp = Interpreter::new(profile);
@@ -716,7 +728,10 @@ fn plan_stream<R: BufRead>(
         la.bytes_read(read)?;
         lex_line(bytes, &mut st).map_err(|e| crate::plan::syntax_error(line_no, bytes, &e))?;
         ann.observe(line_no, bytes, &st);
-        interp.interpret(line_no, bytes, &st, &mut |b| la.push(b))?;
+        interp.interpret(line_no, bytes, &st, &mut |b| match b {
+            crate::plan::Block::Limits(_) if !file_limits => Ok(()),
+            b => la.push(b),
+        })?;
         drain(&mut la, &mut sampler, &mut ann)?;
     }
     interp.finish(&mut |b| la.push(b))?;
@@ -788,6 +803,28 @@ fn original_run<R: BufRead>(
     reference: Option<std::sync::mpsc::SyncSender<Vec<RefSample>>>,
     expected_samples: u64,
 ) -> Result<(RunReport, Vec<String>), ReportError> {
+    original_run_with(
+        input,
+        profile,
+        plant,
+        sim,
+        reference,
+        expected_samples,
+        true,
+    )
+}
+
+/// [`original_run`]; `simulate` false only plans and sends the reference (the report of
+/// the run is then empty).
+fn original_run_with<R: BufRead>(
+    input: R,
+    profile: &Profile,
+    plant: &Profile,
+    sim: SimOptions,
+    reference: Option<std::sync::mpsc::SyncSender<Vec<RefSample>>>,
+    expected_samples: u64,
+    simulate: bool,
+) -> Result<(RunReport, Vec<String>), ReportError> {
     let mut printer = VirtualPrinter::from_profile(plant, sim)?;
     let mut started = false;
     let mut g = Gather::new(expected_samples, slow_filter_samples(plant));
@@ -806,7 +843,7 @@ fn original_run<R: BufRead>(
             &mut last_e,
             &mut batch,
         );
-        for r in &batch {
+        for r in batch.iter().filter(|_| simulate) {
             let y = if started {
                 printer.step(r.xy)
             } else {
@@ -873,7 +910,8 @@ impl ReferenceWindow {
         let k = (t_s / self.ts).max(0.0).round() as u64;
         let lo = (k.saturating_sub(self.half).max(self.base) - self.base) as usize;
         let hi = ((k + self.half).saturating_sub(self.base) as usize).min(last);
-        polyline_distance_sq(p, lo.min(hi), hi, |i| self.buf[i].xy).sqrt()
+        let centre = (k.saturating_sub(self.base) as usize).min(last);
+        polyline_distance_sq(p, centre, lo.min(hi), hi, |i| self.buf[i].xy).sqrt()
     }
 
     fn at(&mut self, t_s: f64) -> Option<(RefSample, [f64; 2])> {
@@ -910,12 +948,131 @@ impl ReferenceWindow {
 pub fn simulate_pair<R1, R2, M>(
     original: R1,
     shaped: R2,
-    mut time_map: M,
+    time_map: M,
     profile: &Profile,
     shaped_profile: &Profile,
     shaped_law: Law,
     plant: &Profile,
     sim: SimOptions,
+    firmware_shapers: Option<&[InputShaper; 2]>,
+    expected_samples: u64,
+) -> Result<(RunReport, RunReport), ReportError>
+where
+    R1: BufRead + Send,
+    R2: BufRead,
+    M: Read,
+{
+    simulate_pair_with(
+        original,
+        shaped,
+        time_map,
+        profile,
+        shaped_profile,
+        shaped_law,
+        true,
+        true,
+        plant,
+        sim,
+        firmware_shapers,
+        expected_samples,
+    )
+}
+
+/// The firmware's own input shaper as the profile configures it (`firmware.input_shaper`),
+/// designed per axis (identity for an axis it does not shape); `None` when it shapes
+/// neither axis or the profile does not say.
+pub fn profile_firmware_shapers(
+    profile: &Profile,
+) -> Result<Option<[InputShaper; 2]>, ReportError> {
+    let Some(a) = profile
+        .firmware
+        .input_shaper
+        .as_ref()
+        .filter(|a| a.iter().any(Option::is_some))
+    else {
+        return Ok(None);
+    };
+    let design = |s: &Option<crate::profile::FirmwareShaper>| {
+        design_peer(&s.as_ref().map(|s| PeerShaper {
+            kind: s.kind.clone(),
+            frequency_hz: s.frequency_hz,
+            damping_ratio: s.damping_ratio,
+        }))
+    };
+    Ok(Some([design(&a[0])?, design(&a[1])?]))
+}
+
+/// The profile a shaped file is run with exactly as written: every segment at its own
+/// feedrate from its start, with no acceleration ramp and no junction limit (what the
+/// segments ask for, before the firmware plans them).
+pub fn as_written_profile(profile: &Profile) -> Profile {
+    let mut p = profile.clone();
+    for l in [
+        &mut p.axes.x.limits,
+        &mut p.axes.y.limits,
+        &mut p.axes.z,
+        &mut p.axes.e,
+    ] {
+        l.velocity_mm_s = 1e7;
+        l.acceleration_mm_s2 = 1e12;
+        l.jerk_mm_s3 = 1e18;
+    }
+    p.planner.square_corner_velocity_mm_s = Some(1e7);
+    if let Some(steps) = &mut p.planner.max_velocity_step_mm_s {
+        *steps = [1e7; 4];
+    }
+    p.planner.extruder_corner_velocity_mm_s = 1e7;
+    p.firmware.minimum_cruise_ratio = 0.0;
+    p
+}
+
+/// The shaped file executed exactly as written ([`as_written_profile`], the file's limit
+/// commands ignored, Klipper's law with its look-ahead never running dry), compared with
+/// the original's intended path.
+pub fn simulate_as_written<R1, R2, M>(
+    original: R1,
+    shaped: R2,
+    time_map: M,
+    profile: &Profile,
+    plant: &Profile,
+    sim: SimOptions,
+    expected_samples: u64,
+) -> Result<RunReport, ReportError>
+where
+    R1: BufRead + Send,
+    R2: BufRead,
+    M: Read,
+{
+    Ok(simulate_pair_with(
+        original,
+        shaped,
+        time_map,
+        profile,
+        &as_written_profile(profile),
+        Law::Klipper(HostTiming::Ideal),
+        false,
+        false,
+        plant,
+        sim,
+        None,
+        expected_samples,
+    )?
+    .1)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn simulate_pair_with<R1, R2, M>(
+    original: R1,
+    shaped: R2,
+    mut time_map: M,
+    profile: &Profile,
+    shaped_profile: &Profile,
+    shaped_law: Law,
+    file_limits: bool,
+    simulate_original: bool,
+    plant: &Profile,
+    sim: SimOptions,
+    firmware_shapers: Option<&[InputShaper; 2]>,
     expected_samples: u64,
 ) -> Result<(RunReport, RunReport), ReportError>
 where
@@ -926,88 +1083,141 @@ where
     let ts = profile.sample_time_s;
     let (tx, rx) = sync_channel::<Vec<RefSample>>(64);
     std::thread::scope(|scope| {
-        let orig = scope
-            .spawn(move || original_run(original, profile, plant, sim, Some(tx), expected_samples));
+        let orig = scope.spawn(move || {
+            original_run_with(
+                original,
+                profile,
+                plant,
+                sim,
+                Some(tx),
+                expected_samples,
+                simulate_original,
+            )
+        });
         let shaped_result = (|| {
             let mut window = ReferenceWindow::new(rx, ts);
             let mut contour = ContourAcc::default();
             let mut printer = VirtualPrinter::from_profile(plant, sim)?;
             let mut started = false;
             let mut g = Gather::new(expected_samples, slow_filter_samples(plant));
+            // The firmware's own input shaper, when it is left on: the planned motion goes
+            // through it (time-centred, as Klipper's kin_shaper.c applies it) before the
+            // motors; the samples wait for their shaped command.
+            let mut firmware = firmware_shapers.map(|s| StreamShaper::with_shapers(s, true, ts));
+            let mut waiting: VecDeque<(f64, bool, [f64; 2])> = VecDeque::new();
+            let mut cmds = Vec::new();
+            // One printer step: command `u` at original time `t_orig`, the file's own
+            // position `pos` (before any firmware shaping).
+            let mut step = |u: [f64; 2], t_orig: f64, homing: bool, pos: [f64; 2]| {
+                let y = if started {
+                    printer.step(u)
+                } else {
+                    started = true;
+                    printer.start(u).unwrap_or(u)
+                };
+                if let Some((r, xy)) = window.at(t_orig) {
+                    let mut r = r;
+                    r.t_s = t_orig;
+                    // Homing in either run: the shaped file homes faster (and is at
+                    // rest sooner) than the intended path does.
+                    if !homing && !r.homing {
+                        g.add(&r, [y[0] - xy[0], y[1] - xy[1]]);
+                        g.add_offset([pos[0] - xy[0], pos[1] - xy[1]]);
+                        if r.printing {
+                            contour.add(window.contour_mm(t_orig, y));
+                        }
+                    }
+                }
+            };
             let mut rec = TimeMapRecord::read(&mut time_map)?;
             // Mapping state: original time at the shaped time `anchor_shaped`.
             let (mut anchor_shaped, mut anchor_orig) = (0.0f64, 0.0f64);
-            let planned = plan_stream(shaped, shaped_profile, shaped_law, |item, samples, _| {
-                // The span this item stands for on the original timeline.
-                let mut span: Option<(f64, f64, f64, f64)> = None;
-                if let PlanItem::Move(pm) = item {
-                    while rec.as_ref().is_some_and(|r| r.line_out < pm.mv.line) {
-                        rec = TimeMapRecord::read(&mut time_map)?;
-                    }
-                    let (t0, t1) = (pm.t_start_s, pm.t_start_s + pm.curve.duration_s);
-                    if let Some(r) = rec.filter(|r| r.line_out == pm.mv.line) {
-                        span = Some((t0, t1, r.t_a_s, r.t_b_s));
-                    }
-                }
-                let homing = is_homing(item);
-                // A firmware stall (a dwell the file does not have: line 0) is time at
-                // rest that stands for no original time.
-                let stall = match item {
-                    PlanItem::Dwell {
-                        t_s,
-                        duration_s,
-                        line: 0,
-                    } => Some(t_s + duration_s),
-                    _ => None,
-                };
-                for s in samples {
-                    let t_orig = match span {
-                        Some((t0, t1, a, b)) if s.t_s >= t0 => {
-                            let f = if t1 > t0 {
-                                ((s.t_s - t0) / (t1 - t0)).min(1.0)
-                            } else {
-                                1.0
-                            };
-                            a + (b - a) * f
+            let planned = plan_stream_with(
+                shaped,
+                shaped_profile,
+                shaped_law,
+                file_limits,
+                |item, samples, _| {
+                    // The span this item stands for on the original timeline.
+                    let mut span: Option<(f64, f64, f64, f64)> = None;
+                    if let PlanItem::Move(pm) = item {
+                        while rec.as_ref().is_some_and(|r| r.line_out < pm.mv.line) {
+                            rec = TimeMapRecord::read(&mut time_map)?;
                         }
-                        _ if stall.is_some() => anchor_orig,
-                        _ => anchor_orig + (s.t_s - anchor_shaped),
+                        let (t0, t1) = (pm.t_start_s, pm.t_start_s + pm.curve.duration_s);
+                        if let Some(r) = rec.filter(|r| r.line_out == pm.mv.line) {
+                            span = Some((t0, t1, r.t_a_s, r.t_b_s));
+                        }
+                    }
+                    let homing = is_homing(item);
+                    // A firmware stall (a dwell the file does not have: line 0) is time at
+                    // rest that stands for no original time.
+                    let stall = match item {
+                        PlanItem::Dwell {
+                            t_s,
+                            duration_s,
+                            line: 0,
+                        } => Some(t_s + duration_s),
+                        _ => None,
                     };
-                    let y = if started {
-                        printer.step([s.pos[0], s.pos[1]])
-                    } else {
-                        started = true;
-                        printer
-                            .start([s.pos[0], s.pos[1]])
-                            .unwrap_or([s.pos[0], s.pos[1]])
-                    };
-                    if let Some((r, xy)) = window.at(t_orig) {
-                        let mut r = r;
-                        r.t_s = t_orig;
-                        // Homing in either run: the shaped file homes faster (and is at
-                        // rest sooner) than the intended path does.
-                        if !homing && !r.homing {
-                            g.add(&r, [y[0] - xy[0], y[1] - xy[1]]);
-                            g.add_offset([s.pos[0] - xy[0], s.pos[1] - xy[1]]);
-                            if r.printing {
-                                contour.add(window.contour_mm(t_orig, y));
+                    for s in samples {
+                        let t_orig = match span {
+                            Some((t0, t1, a, b)) if s.t_s >= t0 => {
+                                let f = if t1 > t0 {
+                                    ((s.t_s - t0) / (t1 - t0)).min(1.0)
+                                } else {
+                                    1.0
+                                };
+                                a + (b - a) * f
+                            }
+                            _ if stall.is_some() => anchor_orig,
+                            _ => anchor_orig + (s.t_s - anchor_shaped),
+                        };
+                        let pos = [s.pos[0], s.pos[1]];
+                        match &mut firmware {
+                            None => step(pos, t_orig, homing, pos),
+                            Some(f) => {
+                                waiting.push_back((t_orig, homing, pos));
+                                f.push(pos, &mut cmds);
+                                for u in cmds.drain(..) {
+                                    if let Some((t, h, p)) = waiting.pop_front() {
+                                        step(u, t, h, p);
+                                    }
+                                }
                             }
                         }
                     }
-                }
-                if let Some((_, t1, _, b)) = span {
-                    anchor_shaped = t1;
-                    anchor_orig = b;
-                }
-                if let Some(end) = stall {
-                    anchor_shaped = end;
-                }
-                Ok(())
-            })
+                    if let Some((_, t1, _, b)) = span {
+                        anchor_shaped = t1;
+                        anchor_orig = b;
+                    }
+                    if let Some(end) = stall {
+                        anchor_shaped = end;
+                    }
+                    Ok(())
+                },
+            )
             .map_err(|e| match e {
                 PlanError::Io(io) => ReportError::Io(io),
                 other => ReportError::Plan(other),
             })?;
+            if let Some(f) = &mut firmware {
+                // The shaper's last impulses act after the file's end, at rest.
+                let mut tail = Vec::new();
+                f.finish_chunk(&mut cmds, &mut tail);
+                let mut last = None;
+                for u in cmds.drain(..) {
+                    if let Some((t, h, p)) = waiting.pop_front() {
+                        step(u, t, h, p);
+                        last = Some((t, p));
+                    }
+                }
+                if let Some((t, p)) = last {
+                    for u in tail {
+                        step(u, t, true, p);
+                    }
+                }
+            }
             // Drain the reference so the original's thread can finish.
             while window.rx.recv().is_ok() {}
             Ok::<_, ReportError>((g, planned, contour.stats()))
@@ -1205,7 +1415,8 @@ pub struct PeerShapers {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct PeerReport {
     /// Where the settings come from: `"profile"` (its `firmware.input_shaper`) or
-    /// `"best of zv, mzv, ei at the profile's modes"` (the profile does not say).
+    /// `"best of zv, mzv, ei at the profile's modes"` (the profile does not say, or its
+    /// firmware shapes nothing: the best it could have).
     pub source: String,
     /// The shapers.
     pub shapers: PeerShapers,
@@ -1222,7 +1433,14 @@ pub struct PeerReport {
 
 /// Where the peer's settings come from, and the candidates (one when the profile says).
 fn peer_candidates(profile: &Profile) -> (String, Vec<PeerShapers>) {
-    if let Some([x, y]) = &profile.firmware.input_shaper {
+    // A firmware that shapes nothing itself (an empty `input_shaper`) is measured against
+    // the best shaper it could have: the stronger peer.
+    if let Some([x, y]) = profile
+        .firmware
+        .input_shaper
+        .as_ref()
+        .filter(|a| a.iter().any(Option::is_some))
+    {
         let peer = |a: &Option<crate::profile::FirmwareShaper>| {
             a.as_ref().map(|a| PeerShaper {
                 kind: a.kind.clone(),
@@ -1413,4 +1631,69 @@ pub fn simulate_with_shaper<R: BufRead>(
     }
     let contour = contour.finish();
     Ok(g.finish(&planned.names, &planned, law, contour))
+}
+
+/// How long after a hold the command's error still counts as the hold's (s): the start of
+/// a print move after an unretraction, where a command that could not lead shows.
+pub const NEAR_HOLD_S: f64 = 0.1;
+
+/// The planned command's own accuracy: the controllers' command (holds included) through
+/// the virtual printer, against the reference they were given, both on the command's clock.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct CommandAccuracy {
+    /// Contour error while printing.
+    pub contour: ContourStats,
+    /// Of that, within [`NEAR_HOLD_S`] after a hold.
+    pub contour_near_holds: ContourStats,
+    /// Of that, elsewhere.
+    pub contour_elsewhere: ContourStats,
+    /// RMS tracking error per axis (µm).
+    pub rms_error_um: [f64; 2],
+}
+
+/// Runs the command trace the shaping wrote ([`crate::shape::CommandRecord`]) through
+/// the virtual printer built from `plant`.
+pub fn simulate_commands<R: Read>(
+    mut trace: R,
+    plant: &Profile,
+    sim: SimOptions,
+) -> Result<CommandAccuracy, ReportError> {
+    use crate::shape::CommandRecord;
+    let ts = plant.sample_time_s;
+    let mut printer = VirtualPrinter::from_profile(plant, sim)?;
+    // Classes: 0 near a hold, 1 elsewhere.
+    let mut contour = ContourTracker::classes(ts, 2);
+    let near_n = (NEAR_HOLD_S / ts).round() as u64;
+    let mut since_hold = u64::MAX;
+    let (mut sq, mut n) = ([0.0; 2], 0u64);
+    let mut k = 0u64;
+    while let Some(r) = CommandRecord::read(&mut trace)? {
+        let y = if k == 0 {
+            printer.start(r.command).unwrap_or(r.command)
+        } else {
+            printer.step(r.command)
+        };
+        since_hold = if r.hold {
+            0
+        } else {
+            since_hold.saturating_add(1)
+        };
+        contour.push_path(r.reference);
+        if r.printing {
+            contour.push_nozzle_in(k as f64, y, u8::from(since_hold > near_n));
+        }
+        for a in 0..2 {
+            sq[a] += (y[a] - r.reference[a]).powi(2);
+        }
+        n += 1;
+        k += 1;
+    }
+    let n = n.max(1) as f64;
+    let c = contour.finish_classes();
+    Ok(CommandAccuracy {
+        contour: c[2],
+        contour_near_holds: c[0],
+        contour_elsewhere: c[1],
+        rms_error_um: sq.map(|s| 1e3 * (s / n).sqrt()),
+    })
 }

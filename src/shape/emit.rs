@@ -48,6 +48,9 @@ pub struct SegmentWriter {
     pub max_feed_mm_min: f64,
     /// The firmware's speed limit of extruder-only moves (mm/min of filament).
     pub max_extrude_only_feed_mm_min: f64,
+    /// The firmware's z speed limit (mm/min): a segment that climbs is never asked to
+    /// climb faster (the firmware would slow the whole segment).
+    pub max_z_feed_mm_min: f64,
     /// Output lines written (for the time map).
     pub lines_out: u64,
     /// Per-second segment counts (segment start times binned by whole seconds of shaped time).
@@ -204,9 +207,10 @@ const MIN_FEED_MM_MIN: f64 = 1e-4;
 /// Significant digits of a written feedrate (relative error 5·10⁻⁵ at most).
 const FEED_DIGITS: i32 = 5;
 
-/// Decimal places of emitted values: 1 µm in x/y/z (the segments are within a tolerance
-/// of several µm anyway), 10⁻⁵ mm of filament.
-const XYZ_DECIMALS: usize = 3;
+/// Decimal places of emitted values: 0.1 µm in x/y/z (where the firmware shaper leaves
+/// tenths of a micrometre of contour error, 1 µm rounding alone would lose to it), 10⁻⁵
+/// mm of filament.
+const XYZ_DECIMALS: usize = 4;
 const E_DECIMALS: usize = 5;
 
 fn round(v: f64, decimals: usize) -> f64 {
@@ -227,6 +231,7 @@ impl SegmentWriter {
             clamped: 0,
             max_feed_mm_min: 60.0 * max_velocity_mm_s,
             max_extrude_only_feed_mm_min: f64::INFINITY,
+            max_z_feed_mm_min: f64::INFINITY,
             lines_out: 0,
             rate: SegmentRate::default(),
             budget: None,
@@ -254,6 +259,12 @@ impl SegmentWriter {
     /// (`max_extrude_only_velocity`, mm/s of filament).
     pub fn with_extrude_only_velocity(mut self, velocity_mm_s: f64) -> SegmentWriter {
         self.max_extrude_only_feed_mm_min = 60.0 * velocity_mm_s;
+        self
+    }
+
+    /// Segments with z motion keep z at or below the firmware's z speed limit (mm/s).
+    pub fn with_z_velocity(mut self, velocity_mm_s: f64) -> SegmentWriter {
+        self.max_z_feed_mm_min = 60.0 * velocity_mm_s;
         self
     }
 
@@ -519,16 +530,24 @@ impl SegmentWriter {
                 v * 60.0 / unit / mult
             }
         };
-        let max_feed = if extrude_only {
+        let mut max_feed = if extrude_only {
             self.max_extrude_only_feed_mm_min.min(self.max_feed_mm_min)
         } else {
             self.max_feed_mm_min
         };
+        if d[2] != 0.0 && len > 0.0 {
+            // The firmware scales the whole move so that z stays within its limit.
+            max_feed = max_feed.min(self.max_z_feed_mm_min * len / d[2].abs());
+        }
         let (lo, hi) = (MIN_FEED_MM_MIN / unit, max_feed / unit);
         if raw > hi {
             self.clamped += 1;
         }
-        let (feed, decimals) = feed_digits(raw.clamp(lo, hi));
+        let (mut feed, decimals) = feed_digits(raw.clamp(lo, hi));
+        if feed > hi {
+            // Rounded over the limit: one unit of the last digit down.
+            feed = round(feed - 10f64.powi(-(decimals as i32)), decimals);
+        }
         if self.feed_file_per_min != Some(feed) {
             line.push_str(" F");
             push_num(&mut line, feed, decimals);
@@ -550,8 +569,14 @@ impl SegmentWriter {
     }
 }
 
+/// The extruder's share of the segment tolerance: e may depart from its original timing by
+/// this many times the x/y/z tolerance (5 µm of filament is 0.012 mm³, a few hundredths
+/// of a percent of what a millimetre of line carries); every move's E total stays exact.
+const E_TOLERANCE_FACTOR: f64 = 5.0;
+
 /// Whether the straight, constant-speed segment from `anchor` to the last of `pts`
-/// passes within `tol` (mm, in x, y, z and e) of every point before it at its time.
+/// passes within `tol` (mm, in x, y and z; [`E_TOLERANCE_FACTOR`]·`tol` in e) of every
+/// point before it at its time.
 fn fits(anchor: &Point, pts: &[Point], tol: f64) -> bool {
     let end = pts[pts.len() - 1];
     let span = end.t_s - anchor.t_s;
@@ -567,7 +592,7 @@ fn fits(anchor: &Point, pts: &[Point], tol: f64) -> bool {
             d2 += (lin - p.pos[i]).powi(2);
         }
         let de = anchor.pos[3] + (end.pos[3] - anchor.pos[3]) * f - p.pos[3];
-        d2 <= tol2 && de.abs() <= tol
+        d2 <= tol2 && de.abs() <= E_TOLERANCE_FACTOR * tol
     })
 }
 
@@ -675,7 +700,7 @@ mod tests {
             .collect();
         let hold = Point {
             t_s: 0.045,
-            pos: [10.0002, 0.0, 0.0, 0.0064],
+            pos: [10.00002, 0.0, 0.0, 0.0064],
             feed: None,
         };
         let mut out = Vec::new();

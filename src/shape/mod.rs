@@ -34,8 +34,9 @@ use emit::{fmt, Point, SegmentWriter};
 /// Settings of a shaping run.
 #[derive(Debug, Clone, Copy)]
 pub struct ShapeOptions {
-    /// The controller of both axes.
-    pub controller: Controller,
+    /// The controllers of the x and y axes (of one kind, with their own settings:
+    /// [`Controller::for_printer`]).
+    pub controllers: [Controller; 2],
     /// Largest distance between the emitted segments and the shaped command (mm).
     pub tolerance_mm: f64,
     /// Virtual printer settings (the hybrid controller's plant).
@@ -43,41 +44,150 @@ pub struct ShapeOptions {
     /// Largest distance the shaped command may be from the planned path (mm): a safety
     /// limit against a controller that has gone unstable.
     pub max_deviation_mm: f64,
-    /// Rest the x/y command keeps around each extruder-only move (s, at most the move's
-    /// own duration): the command settles and starts the next move in it, and holds still
-    /// at its quietest instant while the extruder moves. The rest is extra print time
-    /// ([`default_hold_rest_s`]).
-    pub hold_rest_s: f64,
+    /// Rest the x/y command gets before a hold (an extruder-only or z-only move, during
+    /// which the firmware keeps x/y still) when the path has just stopped there (s): the
+    /// command settles in it, then stands still for the whole hold, as the controller
+    /// planned. Extra print time, at most [`REST_SHARE`] of it ([`default_settle_s`]).
+    pub settle_s: f64,
+    /// What to do with the input shaper the firmware applies itself
+    /// (`firmware.input_shaper`).
+    pub firmware_shaper: FirmwareShaperMode,
 }
 
-/// Share of the print time the rests around holds may take (0.8 %), and how many full
-/// rests may be saved up.
-const REST_SHARE: f64 = 0.008;
+/// What the shaped file does with the firmware's own input shaper.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum FirmwareShaperMode {
+    /// Switch it off for the shaped motion and restore the profile's settings at the end
+    /// (Klipper `SET_INPUT_SHAPER`, Marlin/Prusa `M593`, RepRapFirmware `M593 P`): the
+    /// shaped command is the motion, shaping it again would undo the compensation.
+    #[default]
+    Off,
+    /// Leave it on: the shaped file does not touch it (the controllers and the report must
+    /// then include it).
+    Keep,
+}
+
+/// The lines that switch the firmware's input shaper off on the axes the profile says it
+/// shapes (none when the profile does not say).
+pub fn shaper_off_lines(profile: &Profile) -> Vec<String> {
+    let Some(axes) = &profile.firmware.input_shaper else {
+        return Vec::new();
+    };
+    let on: Vec<&str> = ["X", "Y"]
+        .into_iter()
+        .zip(axes)
+        .filter(|(_, s)| s.is_some())
+        .map(|(a, _)| a)
+        .collect();
+    if on.is_empty() {
+        return Vec::new();
+    }
+    match profile.firmware.flavor {
+        Flavor::Klipper => vec![format!(
+            "SET_INPUT_SHAPER {}",
+            on.iter()
+                .map(|a| format!("SHAPER_FREQ_{a}=0"))
+                .collect::<Vec<_>>()
+                .join(" ")
+        )],
+        Flavor::Marlin => on.iter().map(|a| format!("M593 {a} F0")).collect(),
+        Flavor::RepRap => vec!["M593 P\"none\"".into()],
+    }
+}
+
+/// The lines that restore the firmware's input shaper as the profile configures it.
+pub fn shaper_restore_lines(profile: &Profile) -> Vec<String> {
+    let Some(axes) = &profile.firmware.input_shaper else {
+        return Vec::new();
+    };
+    let on: Vec<(&str, &crate::profile::FirmwareShaper)> = ["X", "Y"]
+        .into_iter()
+        .zip(axes)
+        .filter_map(|(a, s)| s.as_ref().map(|s| (a, s)))
+        .collect();
+    if on.is_empty() {
+        return Vec::new();
+    }
+    match profile.firmware.flavor {
+        Flavor::Klipper => vec![format!(
+            "SET_INPUT_SHAPER {}",
+            on.iter()
+                .map(|(a, s)| format!(
+                    "SHAPER_TYPE_{a}={} SHAPER_FREQ_{a}={} DAMPING_RATIO_{a}={}",
+                    s.kind,
+                    fmt(s.frequency_hz, 3),
+                    fmt(s.damping_ratio, 4)
+                ))
+                .collect::<Vec<_>>()
+                .join(" ")
+        )],
+        Flavor::Marlin => on
+            .iter()
+            .map(|(a, s)| {
+                format!(
+                    "M593 {a} F{} D{}",
+                    fmt(s.frequency_hz, 3),
+                    fmt(s.damping_ratio, 4)
+                )
+            })
+            .collect(),
+        // RepRapFirmware has one shaper for all axes.
+        Flavor::RepRap => {
+            let s = on[0].1;
+            vec![format!(
+                "M593 P\"{}\" F{} S{}",
+                s.kind,
+                fmt(s.frequency_hz, 3),
+                fmt(s.damping_ratio, 4)
+            )]
+        }
+    }
+}
+
+/// Whether a lexed line configures the firmware's input shaper (`SET_INPUT_SHAPER`,
+/// `M593`).
+fn is_shaper_command(bytes: &[u8], st: &Statement) -> bool {
+    match st.code() {
+        Some((b'M', 593, None)) => true,
+        None => st
+            .extended_name(bytes)
+            .is_some_and(|n| n.eq_ignore_ascii_case("SET_INPUT_SHAPER")),
+        _ => false,
+    }
+}
+
+/// Share of the print time the rests before holds may take (1 %), and how many full rests
+/// may be saved up.
+pub const REST_SHARE: f64 = 0.01;
+
+/// Default largest distance between the emitted segments and the shaped command (mm):
+/// 0.2 µm, two steps of the emitted coordinates' 0.1 µm resolution. The firmware's byte
+/// budget widens it where the command is dense.
+pub const DEFAULT_TOLERANCE_MM: f64 = 0.0002;
 const REST_TOKENS_MAX: f64 = 25.0;
 
-/// Around a hold, a command this close to the hold's point counts as quiet (mm): twice the
+/// Around a hold, a command this close to the hold's value counts as still (mm): twice the
 /// 1 µm resolution of written coordinates.
 const REST_QUIET_MM: f64 = 0.002;
 
-/// A tail sample this close to the tail's final value counts as settled (mm): half the
-/// 1 µm resolution of written coordinates.
-const TAIL_STILL_MM: f64 = 0.0005;
-
-/// Most points gathered before a run of motion lines is written out.
-const MAX_RUN_POINTS: usize = 4096;
-
-/// Default [`ShapeOptions::hold_rest_s`] (s) for a profile: half the period of the slower
-/// axis' mode (the command settles and prepares the next move on that time scale; measured
-/// on the sample parts, docs/SHAPING.md), between 5 and 40 ms.
-pub fn default_hold_rest_s(model: &Profile) -> f64 {
+/// Default [`ShapeOptions::settle_s`] for a profile: a quarter of the slower axis' mode
+/// period (s), between 5 and 20 ms.
+pub fn default_settle_s(model: &Profile) -> f64 {
     let f = model
         .axes
         .x
         .model
         .natural_frequency_hz()
         .min(model.axes.y.model.natural_frequency_hz());
-    (0.5 / f).clamp(0.005, 0.04)
+    (0.25 / f).clamp(0.005, 0.02)
 }
+
+/// A tail sample this close to the one written before it counts as settled (mm) and is
+/// left out; the tail's last sample, the rest itself, is always written.
+const TAIL_STILL_MM: f64 = 0.0005;
+
+/// Most points gathered before a run of motion lines is written out.
+const MAX_RUN_POINTS: usize = 4096;
 
 /// What a shaping run did.
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
@@ -100,13 +210,14 @@ pub struct ShapeStats {
     pub segment_time_s: f64,
     /// Chunks (motion between sync points).
     pub chunks: u64,
-    /// Extruder-only moves (retractions, unretractions, primes) written as the slicer wrote
-    /// them while the x/y command held still, and their total time (s).
+    /// Moves without x/y motion (retractions, unretractions, primes, z moves) written as the
+    /// slicer wrote them while the x/y command stands still (the controllers plan for it:
+    /// holds), and their total time (s).
     pub holds: u64,
     /// s.
     pub hold_time_s: f64,
-    /// x/y rest written around the holds, where the command moves (s): print time the
-    /// shaped file adds.
+    /// x/y settling written before holds where the path had just stopped (s): print time
+    /// the shaped file adds.
     pub hold_rest_s: f64,
     /// `G1 F…` lines of the input left out (the segments carry their own feedrates).
     pub feed_lines_dropped: u64,
@@ -146,6 +257,63 @@ pub struct ShapeStats {
     /// Training from a recording, when `--recording` was given.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub training: Option<crate::control::stream::PretrainSummary>,
+    /// What the shaped file does with the firmware's own input shaper: `"off"` (switched
+    /// off for the shaped motion, the profile's settings restored at the end), `"kept"`
+    /// (left on), `"unknown"` (the profile does not say whether there is one: nothing
+    /// written).
+    pub firmware_shaper: &'static str,
+    /// Lines of the input that configure the firmware's shaper, each followed by the
+    /// lines that switch it off again.
+    pub shaper_lines_reasserted: u64,
+    /// Where the command's accuracy goes on its way to the printer (with a report).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error_by_cause: Option<ErrorByCause>,
+}
+
+/// The contour error while printing at each stage from the planned command to the printer,
+/// and what each step adds (µm; a step's share is the root of the difference of the mean
+/// squares, errors adding in quadrature).
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct ErrorByCause {
+    /// The controllers' command, holds and rests included, on the virtual printer against
+    /// the reference it was given.
+    pub command: crate::report::sim::CommandAccuracy,
+    /// The shaped file executed exactly as written: each segment at its own feedrate, no
+    /// acceleration ramps or junction limits (the segment tolerance, the byte budget's
+    /// wider tolerance, rounding of coordinates and feedrates).
+    pub as_written: crate::report::contour::ContourStats,
+    /// The shaped file as the firmware runs it (its acceleration and corner rules, its
+    /// host): the report's shaped run.
+    pub firmware: crate::report::contour::ContourStats,
+    /// RMS contour error the holds add to the command (µm): the error within
+    /// `NEAR_HOLD_S` after them beyond the command's error elsewhere.
+    pub holds_um: f64,
+    /// What writing the command as segments adds (µm).
+    pub segments_um: f64,
+    /// What the firmware's planning of the segments adds (µm).
+    pub firmware_um: f64,
+}
+
+impl ErrorByCause {
+    /// From the three stages' contour errors.
+    pub fn from_stages(
+        command: crate::report::sim::CommandAccuracy,
+        as_written: crate::report::contour::ContourStats,
+        firmware: crate::report::contour::ContourStats,
+    ) -> ErrorByCause {
+        let extra = |a: f64, b: f64| (b * b - a * a).max(0.0).sqrt();
+        let (near, far) = (command.contour_near_holds, command.contour_elsewhere);
+        let n = (near.samples + far.samples).max(1) as f64;
+        let holds = (near.samples as f64 / n * (near.rms_um.powi(2) - far.rms_um.powi(2))).max(0.0);
+        ErrorByCause {
+            holds_um: holds.sqrt(),
+            segments_um: extra(command.contour.rms_um, as_written.rms_um),
+            firmware_um: extra(as_written.rms_um, firmware.rms_um),
+            command,
+            as_written,
+            firmware,
+        }
+    }
 }
 
 /// Errors of a shaping run.
@@ -226,6 +394,49 @@ impl TimeMapRecord {
                 t_a_s: f64::from_le_bytes(b[8..16].try_into().unwrap()),
                 t_b_s: f64::from_le_bytes(b[16..24].try_into().unwrap()),
             })),
+            Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => Ok(None),
+            Err(e) => Err(e),
+        }
+    }
+}
+
+/// One sample of the x/y command as the controllers planned it, beside the reference they
+/// were given (both on the x/y command's clock): what the report runs through the virtual
+/// printer to tell the command's own accuracy from what emission adds.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CommandRecord {
+    /// Reference x, y (mm).
+    pub reference: [f64; 2],
+    /// Command x, y (mm).
+    pub command: [f64; 2],
+    /// The reference extrudes along the path here.
+    pub printing: bool,
+    /// A hold (the firmware's extruder-only or z-only move) or the rests around it.
+    pub hold: bool,
+}
+
+impl CommandRecord {
+    /// Binary form: four little-endian f64 and a flag byte.
+    pub fn write<W: Write>(&self, w: &mut W) -> std::io::Result<()> {
+        for v in self.reference.iter().chain(&self.command) {
+            w.write_all(&v.to_le_bytes())?;
+        }
+        w.write_all(&[u8::from(self.printing) | (u8::from(self.hold) << 1)])
+    }
+
+    /// Reads one record, `None` at the end.
+    pub fn read<R: std::io::Read>(r: &mut R) -> std::io::Result<Option<CommandRecord>> {
+        let mut b = [0u8; 33];
+        match r.read_exact(&mut b) {
+            Ok(()) => {
+                let f = |i: usize| f64::from_le_bytes(b[8 * i..8 * i + 8].try_into().unwrap());
+                Ok(Some(CommandRecord {
+                    reference: [f(0), f(1)],
+                    command: [f(2), f(3)],
+                    printing: b[32] & 1 != 0,
+                    hold: b[32] & 2 != 0,
+                }))
+            }
             Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => Ok(None),
             Err(e) => Err(e),
         }
@@ -395,6 +606,8 @@ enum LineKind {
     /// Written as read.
     Text {
         limit: bool,
+        /// Configures the firmware's input shaper.
+        shaper: bool,
         has_f: bool,
         homing: bool,
         /// The firmware flushes its look-ahead here (a dwell, a wait for the moves, homing).
@@ -418,34 +631,35 @@ struct PendingLine {
 struct MoveEntry {
     pm: PlannedMove,
     chunk: u64,
-    /// Extruder-only time before this move (s): the x/y command runs on the original
-    /// timeline minus it (extruder-only moves are holds of the x/y command).
+    /// The x/y command's clock minus the original's at this move (s): the rests given
+    /// before holds so far.
     shift_s: f64,
-    /// An extruder-only move (retraction, unretraction, prime): written as the slicer
-    /// wrote it while x/y hold still.
+    /// A move without x/y motion (retraction, unretraction, prime, z move): written as the
+    /// slicer wrote it while the x/y command stands still (a hold).
     hold: bool,
-    /// For a hold: the rest kept on the x/y clock around it (s).
+    /// For a hold: the rest on the x/y clock before it, where the command settles (s).
     rest_s: f64,
+    /// For a hold: the rest on the x/y clock after it, where the command may start ahead
+    /// of the path (s).
+    lead_s: f64,
 }
 
 impl MoveEntry {
-    /// The time on the x/y command's clock at which this move's x/y motion is complete.
+    /// The time on the x/y command's clock at which this move is complete.
     fn xy_end_s(&self) -> f64 {
-        if self.hold {
-            self.pm.t_start_s - self.shift_s + self.rest_s
-        } else {
-            self.pm.t_start_s + self.pm.curve.duration_s - self.shift_s
-        }
+        self.pm.t_start_s + self.pm.curve.duration_s + self.shift_s + self.rest_s + self.lead_s
     }
 }
 
-/// Whether a planned move is a hold of the x/y command: no x/y motion, extrusion (a
-/// retraction, unretraction or prime, with or without z). Firmware runs such a move at the
-/// extruder's own limits; merged with x/y settling it would become a move with a huge
-/// extrusion ratio (refused by Klipper) or be stretched.
+/// Whether a planned move is a hold of the x/y command: no x/y motion, but extrusion or z
+/// (a retraction, unretraction or prime, a layer change or z hop). Firmware runs such a
+/// move with x/y standing still, at the extruder's or z's own limits; merged with x/y
+/// motion it would become a move with a huge extrusion ratio (refused by Klipper), be
+/// stretched, or change its timing. The controllers plan the x/y command to stand still
+/// over it ([`StreamShaper::hold`]).
 fn is_hold(mv: &crate::plan::Move) -> bool {
     let d = mv.delta();
-    d[0] == 0.0 && d[1] == 0.0 && d[3] != 0.0
+    d[0] == 0.0 && d[1] == 0.0 && (d[2] != 0.0 || d[3] != 0.0)
 }
 
 /// Commands of one chunk.
@@ -463,7 +677,7 @@ struct Chunk {
     end_index: u64,
     /// z and e at the chunk end, for the tail.
     ze_end: [f64; 2],
-    /// Extruder-only time held before the chunk's end (s): original = x/y clock + this.
+    /// The x/y clock minus the original's at the chunk's end (s).
     shift_s: f64,
 }
 
@@ -503,14 +717,20 @@ struct Engine<'w, W: Write, M: Write> {
     header_written: bool,
     header: Vec<String>,
     limits: Vec<String>,
+    /// The lines that switch the firmware's shaper off (empty: leave it as it is).
+    shaper_off: Vec<String>,
+    /// The ending of the last input line written as read.
+    last_ending: Option<LineEnding>,
     shaped: ShapedLimits,
     flavor: Flavor,
     last_ze: [f64; 2],
     /// x/y where the motion so far ends (the last move's exact end).
     rest_xy: [f64; 2],
-    /// Extruder-only time so far (s): the x/y command's clock is the original's minus it.
-    hold_s: f64,
-    hold_rest_s: f64,
+    /// The x/y command's clock minus the original's (s): rests given before holds so far.
+    shift_s: f64,
+    /// x/y clock time since which the path has stood still (s).
+    still_since_s: f64,
+    settle_s: f64,
     /// Rest time the holds may still take (s), and the original time it was counted at.
     rest_tokens_s: f64,
     rest_clock_s: f64,
@@ -523,6 +743,12 @@ struct Engine<'w, W: Write, M: Write> {
     stats: ShapeStats,
     cmd_buf: Vec<[f64; 2]>,
     spans: Vec<(f64, f64)>,
+    /// Where the planned command goes, with its reference ([`CommandRecord`]), if asked.
+    trace: Option<&'w mut dyn Write>,
+    /// Reference samples pushed whose command has not come yet: x, y, printing, hold.
+    trace_refs: VecDeque<([f64; 2], bool, bool)>,
+    /// Extruder position of the last sample pushed.
+    last_e: f64,
 }
 
 /// Shapes `input` into `out`; writes the time map of every emitted motion line to `map`.
@@ -548,6 +774,25 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
     opts: &ShapeOptions,
     out: &mut W,
     map: &mut M,
+    progress: impl FnMut(u64),
+    prepare: impl FnOnce(
+        &mut StreamShaper,
+    ) -> Result<Option<crate::control::stream::PretrainSummary>, ShapeError>,
+) -> Result<ShapeStats, ShapeError> {
+    shape_reader_traced(input, model, plant, opts, out, map, None, progress, prepare)
+}
+
+/// [`shape_reader_with`] that also writes every planned command sample with its reference
+/// to `trace` ([`CommandRecord`], in order).
+#[allow(clippy::too_many_arguments)]
+pub fn shape_reader_traced<'w, R: BufRead, W: Write, M: Write>(
+    input: R,
+    model: &Profile,
+    plant: &Profile,
+    opts: &ShapeOptions,
+    out: &'w mut W,
+    map: &'w mut M,
+    trace: Option<&'w mut dyn Write>,
     mut progress: impl FnMut(u64),
     prepare: impl FnOnce(
         &mut StreamShaper,
@@ -557,17 +802,20 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
     let mut interp = Interpreter::new(model);
     let start = interp.machine_position();
     let settle = (opts.tolerance_mm * 0.1).max(1e-6);
-    let mut shaper = StreamShaper::new(opts.controller, model, plant, opts.sim, settle)?;
+    let mut shaper = StreamShaper::new(opts.controllers, model, plant, opts.sim, settle)?;
     let training = prepare(&mut shaper)?;
     let mut header = vec![format!(
         "; shaped by hfbf-gcode {}: controller={} tolerance_mm={} profile={} sample_time_s={}",
         env!("CARGO_PKG_VERSION"),
-        opts.controller.name(),
+        opts.controllers[0].name(),
         fmt(opts.tolerance_mm, 6),
         model.name,
         fmt(ts, 6)
     )];
     header.push("; hfbf-gcode: x/y motion below is the shaped command; firmware limits set so it runs as timed".into());
+    if opts.firmware_shaper == FirmwareShaperMode::Off && !shaper_off_lines(model).is_empty() {
+        header.push("; hfbf-gcode: the firmware's input shaper is off for the shaped motion (it is the shaping) and restored at the end".into());
+    }
     let mut e = Engine {
         ts,
         tolerance_mm: opts.tolerance_mm,
@@ -596,6 +844,7 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
             })
             .with_accel(shaped_limits(model).acceleration_mm_s2)
             .with_extrude_only_velocity(model.extruder.max_extrude_only_velocity_mm_s)
+            .with_z_velocity(model.axes.z.velocity_mm_s)
             .with_range(std::array::from_fn(|i| {
                 let l = model.axes.limits()[i];
                 (l.position_min_mm, l.position_max_mm)
@@ -606,13 +855,19 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
         header_written: false,
         header,
         limits: limit_lines(model),
+        last_ending: None,
+        shaper_off: match opts.firmware_shaper {
+            FirmwareShaperMode::Off => shaper_off_lines(model),
+            FirmwareShaperMode::Keep => Vec::new(),
+        },
         shaped: shaped_limits(model),
         flavor: model.firmware.flavor,
         last_ze: [start[2], start[3]],
         rest_xy: [start[0], start[1]],
-        hold_s: 0.0,
-        hold_rest_s: opts.hold_rest_s.max(0.0),
-        rest_tokens_s: REST_TOKENS_MAX * opts.hold_rest_s.max(0.0),
+        shift_s: 0.0,
+        still_since_s: 0.0,
+        settle_s: opts.settle_s.max(0.0),
+        rest_tokens_s: REST_TOKENS_MAX * opts.settle_s.max(0.0),
         rest_clock_s: 0.0,
         run: Vec::new(),
         run_t0: 0.0,
@@ -621,10 +876,18 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
         stats: ShapeStats {
             max_segments_per_s: model.firmware.max_segments_per_s,
             training,
+            firmware_shaper: match (opts.firmware_shaper, &model.firmware.input_shaper) {
+                (_, None) => "unknown",
+                (FirmwareShaperMode::Off, Some(_)) => "off",
+                (FirmwareShaperMode::Keep, Some(_)) => "kept",
+            },
             ..ShapeStats::default()
         },
         cmd_buf: Vec::new(),
         spans: Vec::new(),
+        trace,
+        trace_refs: VecDeque::new(),
+        last_e: start[3],
     };
     // The reference: the profile's motion law (the firmware's own, where it says so).
     let law = Law::of_profile(model);
@@ -656,6 +919,7 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
         } else {
             LineKind::Text {
                 limit: is_limit_command(bytes, &st),
+                shaper: is_shaper_command(bytes, &st),
                 has_f,
                 homing: homing > 0,
                 flush,
@@ -683,6 +947,17 @@ pub fn shape_reader_with<R: BufRead, W: Write, M: Write>(
     e.emit_ready()?;
     e.flush_run()?;
     debug_assert!(e.pending.is_empty(), "every line written");
+    if e.header_written && !e.shaper_off.is_empty() {
+        // After the shaped motion, the firmware's shaper as the printer is configured (on
+        // a line of its own: the input's last line may have had no newline).
+        if e.last_ending == Some(LineEnding::None) {
+            writeln!(e.out)?;
+        }
+        for l in shaper_restore_lines(model) {
+            writeln!(e.out, "{l}")?;
+            e.writer.lines_out += 1;
+        }
+    }
     progress(reader.bytes_read());
     e.stats.lines_in = n_lines;
     e.stats.lines_out = e.writer.lines_out;
@@ -712,73 +987,97 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
     /// clock and the position move on.
     fn items(&mut self, items: Vec<PlanItem>) -> Result<(), ShapeError> {
         for item in items {
+            let xy_item = self.on_xy_clock(&item);
             match &item {
                 PlanItem::Move(pm) if pm.mv.kind == MoveKind::Homing => {
                     // The firmware homes by itself (between two sync points): the motion is
                     // not shaped, only the clock and the position move on.
-                    self.sampler.item(&self.on_xy_clock(&item))?;
+                    self.sampler.item(&xy_item)?;
                     let n = self.sampler_samples().len();
                     self.sample_index += n as u64;
                     self.last_ze = [pm.mv.end[2], pm.mv.end[3]];
                     self.rest_xy = [pm.mv.end[0], pm.mv.end[1]];
+                    self.still_since_s = pm.t_start_s + pm.curve.duration_s + self.shift_s;
                 }
                 PlanItem::Move(pm) if is_hold(&pm.mv) => {
-                    // An extruder-only move: the x/y command holds still while it runs, so
-                    // it takes no time on the x/y clock but the rest kept around it.
-                    let d = pm.curve.duration_s;
-                    // The rests may take at most REST_SHARE of the print time: where the
-                    // slicer retracts often, each gets less.
-                    let now = pm.t_start_s;
+                    // x/y stand still while the firmware runs this move. Where the path has
+                    // only just stopped, the command first gets a rest to settle in (extra
+                    // time, within its share of the print); then it stands still from the
+                    // sample at or before the hold's start to the one at or after its end
+                    // (first-order hold between samples). The samples before are pushed,
+                    // their batches not yet solved: the controllers plan the stop and the
+                    // start around it.
+                    let (t0, d) = (pm.t_start_s, pm.curve.duration_s);
                     self.rest_tokens_s = (self.rest_tokens_s
-                        + (now - self.rest_clock_s).max(0.0) * REST_SHARE)
-                        .min(REST_TOKENS_MAX * self.hold_rest_s);
-                    self.rest_clock_s = now;
-                    let rest_s = d.min(self.hold_rest_s).min(self.rest_tokens_s.max(0.0));
+                        + (t0 - self.rest_clock_s).max(0.0) * REST_SHARE)
+                        .min(REST_TOKENS_MAX * self.settle_s);
+                    self.rest_clock_s = t0;
+                    let still_s = (t0 + self.shift_s - self.still_since_s).max(0.0);
+                    let rest_s = (self.settle_s - still_s)
+                        .max(0.0)
+                        .min(self.rest_tokens_s.max(0.0));
                     self.rest_tokens_s -= rest_s;
+                    // After it, the command may start ahead of the path (the inverse of the
+                    // axis leads a start from rest); where it does not move, no time is
+                    // written.
+                    let lead_s = self.settle_s;
+                    let x0 = (t0 + self.shift_s + rest_s) / self.ts;
+                    let x1 = x0 + d / self.ts;
+                    let (f0, f1) = (x0.floor().max(0.0) as i64, x1.ceil() as i64);
+                    self.shaper
+                        .hold(f0 - self.sample_index as i64, (f1 - f0 + 1) as usize);
+                    self.stats.holds += 1;
+                    self.stats.hold_time_s += d;
+                    self.sample(&xy_item)?;
                     self.moves.push_back(MoveEntry {
                         pm: pm.clone(),
                         chunk: self.chunk_id,
-                        shift_s: self.hold_s,
+                        shift_s: self.shift_s,
                         hold: true,
                         rest_s,
+                        lead_s,
                     });
-                    self.hold_s += d - rest_s;
-                    self.stats.holds += 1;
-                    self.stats.hold_time_s += d;
+                    // The rests come around the hold on the x/y clock; what follows moves up.
+                    self.shift_s += rest_s + lead_s;
                     self.last_ze = [pm.mv.end[2], pm.mv.end[3]];
                 }
                 PlanItem::Move(pm) => {
-                    self.sample(&self.on_xy_clock(&item))?;
+                    self.sample(&xy_item)?;
                     self.moves.push_back(MoveEntry {
                         pm: pm.clone(),
                         chunk: self.chunk_id,
-                        shift_s: self.hold_s,
+                        shift_s: self.shift_s,
                         hold: false,
                         rest_s: 0.0,
+                        lead_s: 0.0,
                     });
                     self.last_ze = [pm.mv.end[2], pm.mv.end[3]];
                     self.rest_xy = [pm.mv.end[0], pm.mv.end[1]];
+                    let d = pm.mv.delta();
+                    if d[0] != 0.0 || d[1] != 0.0 {
+                        self.still_since_s = pm.t_start_s + pm.curve.duration_s + self.shift_s;
+                    }
                 }
                 PlanItem::Dwell { t_s, .. } => {
-                    self.end_chunk(*t_s - self.hold_s);
-                    self.sample(&self.on_xy_clock(&item))?;
+                    self.end_chunk(*t_s + self.shift_s);
+                    self.sample(&xy_item)?;
                 }
                 PlanItem::Stop { t_s, .. } => {
-                    self.sample(&self.on_xy_clock(&item))?;
-                    self.end_chunk(*t_s - self.hold_s);
+                    self.sample(&xy_item)?;
+                    self.end_chunk(*t_s + self.shift_s);
                 }
             }
         }
         Ok(())
     }
 
-    /// The item on the x/y command's clock (extruder-only time taken out).
+    /// The item on the x/y command's clock (the rests before holds put in).
     fn on_xy_clock(&self, item: &PlanItem) -> PlanItem {
-        let h = self.hold_s;
+        let h = self.shift_s;
         match item {
             PlanItem::Move(pm) => {
                 let mut pm = pm.clone();
-                pm.t_start_s -= h;
+                pm.t_start_s += h;
                 PlanItem::Move(pm)
             }
             PlanItem::Dwell {
@@ -786,12 +1085,12 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                 duration_s,
                 line,
             } => PlanItem::Dwell {
-                t_s: t_s - h,
+                t_s: t_s + h,
                 duration_s: *duration_s,
                 line: *line,
             },
             PlanItem::Stop { t_s, line, reason } => PlanItem::Stop {
-                t_s: t_s - h,
+                t_s: t_s + h,
                 line: *line,
                 reason: *reason,
             },
@@ -823,16 +1122,49 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
             // The chunk starts at its first sample (commands arrive later, by the preview).
             self.current_chunk();
         }
+        let hold = matches!(item, PlanItem::Move(pm) if is_hold(&pm.mv));
         let mut cmds = std::mem::take(&mut self.cmd_buf);
         for s in &samples {
+            if self.trace.is_some() {
+                let printing = !hold && s.pos[3] > self.last_e + 1e-9;
+                self.trace_refs
+                    .push_back(([s.pos[0], s.pos[1]], printing, hold));
+            }
+            self.last_e = s.pos[3];
             self.shaper.push([s.pos[0], s.pos[1]], &mut cmds);
         }
         self.sample_index += samples.len() as u64;
+        self.trace_commands(&cmds, false)?;
         if !samples.is_empty() || !cmds.is_empty() {
             let c = self.current_chunk();
             c.cmds.extend(cmds.drain(..));
         }
         self.cmd_buf = cmds;
+        Ok(())
+    }
+
+    /// Writes commands with the reference samples they answer to the trace (a tail's, past
+    /// the chunk's last sample, with the chunk's rest).
+    fn trace_commands(&mut self, cmds: &[[f64; 2]], tail: bool) -> Result<(), ShapeError> {
+        let Some(w) = self.trace.as_mut() else {
+            return Ok(());
+        };
+        for u in cmds {
+            let (reference, printing, hold) = if tail {
+                (self.rest_xy, false, false)
+            } else {
+                self.trace_refs
+                    .pop_front()
+                    .unwrap_or((self.rest_xy, false, false))
+            };
+            CommandRecord {
+                reference,
+                command: *u,
+                printing,
+                hold,
+            }
+            .write(w)?;
+        }
         Ok(())
     }
 
@@ -846,9 +1178,12 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
         let mut tail = Vec::new();
         self.shaper
             .finish_chunk_at(self.rest_xy, &mut cmds, &mut tail);
+        // (A trace error shows again when the trace is flushed.)
+        let _ = self.trace_commands(&cmds, false);
+        let _ = self.trace_commands(&tail, true);
         let end_index = self.sample_index;
         let ze = self.last_ze;
-        let hold_s = self.hold_s;
+        let shift_s = self.shift_s;
         let id = self.chunk_id;
         let has = self.chunks.back().is_some_and(|c| c.id == id);
         if !has && cmds.is_empty() {
@@ -865,7 +1200,7 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
         c.t_end_s = t_s;
         c.end_index = end_index;
         c.ze_end = ze;
-        c.shift_s = hold_s;
+        c.shift_s = shift_s;
         let has_tail = !tail.is_empty();
         c.tail = tail;
         self.stats.chunks += 1;
@@ -935,7 +1270,12 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
     fn write_header(&mut self) -> Result<(), ShapeError> {
         if !self.header_written {
             self.header_written = true;
-            for l in self.header.iter().chain(&self.limits) {
+            for l in self
+                .header
+                .iter()
+                .chain(&self.limits)
+                .chain(&self.shaper_off)
+            {
                 writeln!(self.out, "{l}")?;
                 self.writer.lines_out += 1;
                 self.writer.spend(l.len() + 1);
@@ -966,6 +1306,7 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
             match front.kind {
                 LineKind::Text {
                     limit,
+                    shaper,
                     has_f,
                     homing,
                     flush,
@@ -987,9 +1328,15 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                         without_xy_words(&p.bytes)
                     };
                     write_line(self.out, &bytes, p.ending)?;
+                    self.last_ending = Some(p.ending);
                     self.writer.lines_out += 1;
                     self.stats.verbatim.insert(self.writer.lines_out);
                     self.writer.spend(bytes.len() + p.ending.as_bytes().len());
+                    if p.ending == LineEnding::None && (limit || shaper) {
+                        // The file's last line, with no newline: what follows gets its own.
+                        writeln!(self.out)?;
+                        self.last_ending = Some(LineEnding::Lf);
+                    }
                     if flush {
                         self.writer.after_flush();
                     }
@@ -1002,6 +1349,16 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                             self.writer.lines_out += 1;
                             self.writer.spend(l.len() + 1);
                         }
+                    }
+                    if shaper && !self.shaper_off.is_empty() {
+                        // The file turns the firmware's shaper on again: off it goes, the
+                        // shaped motion must not be shaped twice.
+                        for l in &self.shaper_off {
+                            writeln!(self.out, "{l}")?;
+                            self.writer.lines_out += 1;
+                            self.writer.spend(l.len() + 1);
+                        }
+                        self.stats.shaper_lines_reasserted += 1;
                     }
                     if has_f {
                         self.writer.feed_file_per_min = None;
@@ -1070,24 +1427,23 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                 .map_or(0.0, |m| m.pm.t_start_s + m.pm.curve.duration_s),
         );
         if entries.len() == 1 && entries[0].hold {
-            // Retraction, unretraction, prime: the line as the slicer wrote it (its own
-            // speed, its own line), x/y holding still where the shaped command is, at the
-            // quietest instant of the rest kept around it.
+            // Retraction, unretraction, prime, z move: the line as the slicer wrote it (its
+            // own speed), after the command's settling rest, x/y standing still where the
+            // shaped command stands (the controllers planned the hold).
             return self.emit_hold_move(line, &entries[0], has_f);
         }
-        // Points of the shaped command over each move: every sample instant of the x/y
-        // clock inside it and its end; x/y from the command, z/e from the original move at
-        // the same (original) time.
+        // Points of the shaped command over each move: every sample instant inside it and
+        // its end; x/y from the command, z/e from the original move at the same time.
         let mut per_move: Vec<Vec<Point>> = Vec::with_capacity(entries.len());
         let mut at_rest = true;
         for m in entries {
-            let sh = m.shift_s;
             let (t0, t1) = (m.pm.t_start_s, m.pm.t_start_s + m.pm.curve.duration_s);
             let mut pts = Vec::new();
             let mut worst = (0.0f64, 0u64);
             let moves_xy = m.pm.mv.delta()[0] != 0.0 || m.pm.mv.delta()[1] != 0.0;
+            let sh = m.shift_s;
             let mut push = |t: f64, pts: &mut Vec<Point>| -> bool {
-                let Some(u) = self.command(m.chunk, t - sh) else {
+                let Some(u) = self.command(m.chunk, t + sh) else {
                     return false;
                 };
                 let p = m.pm.position_at(t);
@@ -1108,12 +1464,12 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
             // Sample instants closer than a tenth of Ts to either end would make
             // vanishingly short segments; the end points cover them.
             let margin = 0.1 * self.ts;
-            let (x0, x1) = (t0 - sh, t1 - sh);
+            let (x0, x1) = (t0 + sh, t1 + sh);
             let mut k = (x0 / self.ts).floor() as i64 + 1;
             while (k as f64) * self.ts < x1 - margin {
-                let tx = k as f64 * self.ts;
-                if tx > x0 + margin {
-                    push(tx + sh, &mut pts);
+                let tk = k as f64 * self.ts;
+                if tk > x0 + margin {
+                    push(tk - sh, &mut pts);
                 }
                 k += 1;
             }
@@ -1129,22 +1485,6 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                     deviation_mm: dev,
                     limit_mm: self.max_deviation_mm,
                 });
-            }
-            if !moves_xy {
-                // A z move while the command still settles: one segment at the line's own
-                // feedrate, so the firmware runs it with z's own speed and acceleration as
-                // it ran the original, the x/y creep riding along. Split into many short
-                // segments, every junction would be limited and the move would take many
-                // times longer; at the mean speed its timing, from rest, would be off.
-                pts.drain(..pts.len().saturating_sub(1));
-                let fr = &line.frame_before;
-                let unit = if fr.inches { 25.4 } else { 1.0 };
-                if let Some(p) = pts.last_mut() {
-                    // The speed the firmware gave the original line (its feedrate within
-                    // z's limit): asked for as such, it is not slowed again.
-                    let v = m.pm.mv.feed_mm_s.min(m.pm.mv.max_velocity_mm_s);
-                    p.feed = Some(v * 60.0 / unit / fr.feed_multiplier.max(1e-9));
-                }
             }
             // The move's exact end for z and e (and x/y when the chunk ends at rest here).
             if let Some(last) = pts.last_mut() {
@@ -1213,8 +1553,9 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
         Ok(())
     }
 
-    /// An extruder-only move: the x/y command over the rest kept around it, split at its
-    /// quietest sample, with the line itself at the split.
+    /// A hold: the command's settling rest before it, the line as the slicer wrote it with
+    /// x/y standing where the command stands, and the command's lead after it — of the
+    /// rests only where the command moves (extra print time, mapped to no original time).
     fn emit_hold_move(
         &mut self,
         line: &PendingLine,
@@ -1223,97 +1564,94 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
     ) -> Result<(), ShapeError> {
         self.flush_run()?;
         let (t0, t1) = (m.pm.t_start_s, m.pm.t_start_s + m.pm.curve.duration_s);
-        let x0 = t0 - m.shift_s;
+        // On the x/y clock: the rest [x0, x1), the hold from x1 for the move's time, the
+        // lead (x2, x3].
+        let x0 = t0 + m.shift_s;
         let x1 = x0 + m.rest_s;
-        // The command at the rest's ends and its samples in between (x/y clock).
-        let mut taus = vec![x0];
-        let mut k = (x0 / self.ts).floor() as i64 + 1;
-        while (k as f64) * self.ts < x1 - 0.1 * self.ts {
-            taus.push(k as f64 * self.ts);
-            k += 1;
-        }
-        if x1 > x0 {
-            taus.push(x1);
-        }
+        let x2 = x1 + (t1 - t0);
+        let x3 = x2 + m.lead_s;
+        let held = self.command(m.chunk, x1).unwrap_or(self.rest_xy);
+        let samples = |a: f64, b: f64| {
+            let mut v = Vec::new();
+            let mut k = (a / self.ts).floor() as i64 + 1;
+            while (k as f64) * self.ts < b - 0.1 * self.ts {
+                v.push(k as f64 * self.ts);
+                k += 1;
+            }
+            v
+        };
+        let far = |u: &[f64; 2]| (u[0] - held[0]).abs().max((u[1] - held[1]).abs()) > REST_QUIET_MM;
+        // Before: the samples up to the last one away from where the command stands, then
+        // one sample on to it.
+        let ze0 = [m.pm.mv.start[2], m.pm.mv.start[3]];
+        let taus = samples(x0, x1);
         let us: Vec<[f64; 2]> = taus
             .iter()
-            .map(|&t| self.command(m.chunk, t).unwrap_or(self.rest_xy))
+            .map(|&t| self.command(m.chunk, t).unwrap_or(held))
             .collect();
-        // Quietest instant: the smallest step to the neighbouring samples.
-        let step = |i: usize| {
-            let a = us[i.saturating_sub(1)];
-            let b = us[(i + 1).min(us.len() - 1)];
-            (b[0] - a[0]).hypot(b[1] - a[1])
-        };
-        let h = (0..us.len())
-            .min_by(|&a, &b| step(a).total_cmp(&step(b)))
-            .unwrap_or(0);
-        let (ze0, ze1) = (
-            [m.pm.mv.start[2], m.pm.mv.start[3]],
-            [m.pm.mv.end[2], m.pm.mv.end[3]],
-        );
-        // Only where the command is away from where it holds does the rest take time: the
-        // quiet stretches next to the hold are left out (the hold's own point is reached
-        // within REST_QUIET_MM of them).
-        let far =
-            |i: usize| (us[i][0] - us[h][0]).abs().max((us[i][1] - us[h][1]).abs()) > REST_QUIET_MM;
         let mut pre: Vec<Point> = Vec::new();
-        if let Some(last_far) = (0..h).rev().find(|&i| far(i)) {
-            for i in 1..=last_far {
+        if let Some(last_far) = us.iter().rposition(far) {
+            for i in 0..=last_far {
                 pre.push(Point {
-                    t_s: taus[i],
+                    t_s: t0 + (taus[i] - x0),
                     pos: [us[i][0], us[i][1], ze0[0], ze0[1]],
                     feed: None,
                 });
             }
             pre.push(Point {
-                t_s: taus[last_far] + self.ts,
-                pos: [us[h][0], us[h][1], ze0[0], ze0[1]],
+                t_s: t0 + (taus[last_far] + self.ts - x0),
+                pos: [held[0], held[1], ze0[0], ze0[1]],
                 feed: None,
             });
         }
+        // After: from one sample before the command leaves where it stood.
+        let ze1 = [m.pm.mv.end[2], m.pm.mv.end[3]];
+        let taus = samples(x2, x3 + 0.5 * self.ts);
+        let us: Vec<[f64; 2]> = taus
+            .iter()
+            .map(|&t| self.command(m.chunk, t).unwrap_or(held))
+            .collect();
         let mut post: Vec<Point> = Vec::new();
-        let post_from = taus[h];
-        if let Some(first_far) = (h + 1..us.len()).find(|&i| far(i)) {
-            // Start moving one sample before the command leaves the hold's point.
-            let shift = taus[first_far - 1] - taus[h];
+        if let Some(first_far) = us.iter().position(far) {
+            let from = if first_far == 0 {
+                x2
+            } else {
+                taus[first_far - 1]
+            };
             for i in first_far..us.len() {
                 post.push(Point {
-                    t_s: taus[i] - shift,
+                    t_s: t1 + (taus[i] - from),
                     pos: [us[i][0], us[i][1], ze1[0], ze1[1]],
                     feed: None,
                 });
             }
         }
-        self.stats.hold_rest_s += pre.last().map_or(0.0, |p| p.t_s - taus[0])
-            + post.last().map_or(0.0, |p| p.t_s - post_from);
-        if !pre.is_empty() || !post.is_empty() {
-            self.write_header()?;
-        }
-        self.write_rest(&pre, taus[0], &line.frame_before, t0)?;
+        self.stats.hold_rest_s +=
+            pre.last().map_or(0.0, |p| p.t_s - t0) + post.last().map_or(0.0, |p| p.t_s - t1);
+        self.write_rest(&pre, t0, &line.frame_before)?;
         self.emit_hold(line, has_f, t0, t1)?;
-        self.write_rest(&post, post_from, &line.frame_after, t1)?;
+        self.write_rest(&post, t1, &line.frame_after)?;
         Ok(())
     }
 
-    /// x/y-only segments of the command at rest around a hold (extra time, mapped to the
-    /// original instant `t_map_s`).
+    /// x/y-only segments of the command resting around a hold: extra time, mapped to the
+    /// original instant `t_map_s` (the points' own times give the segments' durations).
     fn write_rest(
         &mut self,
         pts: &[Point],
-        t_from_s: f64,
-        frame: &CoordFrame,
         t_map_s: f64,
+        frame: &CoordFrame,
     ) -> Result<(), ShapeError> {
         if pts.is_empty() {
             return Ok(());
         }
+        self.write_header()?;
         let mut spans = std::mem::take(&mut self.spans);
         spans.clear();
         let first_out = self.writer.lines_out;
         self.writer.write_points(
             self.out,
-            t_from_s,
+            t_map_s,
             pts,
             frame,
             &mut spans,
@@ -1354,6 +1692,7 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
         }
         let bytes = without_xy_words(&line.bytes);
         write_line(self.out, &bytes, line.ending)?;
+        self.last_ending = Some(line.ending);
         self.writer.lines_out += 1;
         self.stats.verbatim.insert(self.writer.lines_out);
         self.writer
@@ -1379,7 +1718,7 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
         // Tail sample m sits at padded index end_index + m, i.e. (end_index + m)·Ts on the
         // chunk's clock; on the shaped clock it follows the chunk's end.
         let t_end = c.t_end_s;
-        let t_end_original = t_end + c.shift_s;
+        let t_end_original = t_end - c.shift_s;
         // The tail ends once the command has settled; a stretch where the command no longer
         // moves takes time for nothing (and written as a dwell it would make Klipper flush
         // its look-ahead): its samples are left out and the ones after move up.
@@ -1397,6 +1736,17 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                 feed: None,
             });
             at += 1;
+        }
+        // The chunk ends exactly at its rest (the sync point): the last sample is written
+        // even when it is within TAIL_STILL_MM of the one before.
+        if let (Some(last), Some(p)) = (c.tail.last(), prev) {
+            if *last != p {
+                pts.push(Point {
+                    t_s: t_end + ((c.end_index + at) as f64 * self.ts - t_end).max(1e-6),
+                    pos: [last[0], last[1], c.ze_end[0], c.ze_end[1]],
+                    feed: None,
+                });
+            }
         }
         let tail_s = pts.last().map_or(0.0, |p| p.t_s - t_end);
         self.write_header()?;

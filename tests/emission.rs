@@ -1,0 +1,241 @@
+//! What the shaped file does on the way from the planned command to the printer: the
+//! firmware's own input shaper switched off and restored, retractions and z moves held
+//! still where the controllers planned them, and the report's error by cause.
+
+use std::path::{Path, PathBuf};
+
+use assert_cmd::Command;
+use predicates::prelude::*;
+
+fn bin() -> Command {
+    Command::cargo_bin("hfbf-gcode").unwrap()
+}
+
+fn root() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn sample(name: &str) -> PathBuf {
+    root().join("gcode-samples").join(name)
+}
+
+/// A bundled profile with `edit` applied, written to `dir`.
+fn profile_with(dir: &Path, name: &str, edit: impl FnOnce(&mut serde_json::Value)) -> PathBuf {
+    let mut v: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(root().join("machine-profiles").join(format!("{name}.json"))).unwrap(),
+    )
+    .unwrap();
+    edit(&mut v);
+    let p = dir.join(format!("{name}-edited.json"));
+    std::fs::write(&p, v.to_string()).unwrap();
+    p
+}
+
+fn shape(input: &Path, profile: &Path, extra: &[&str]) -> (String, String) {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("s.gcode");
+    let assert = bin()
+        .arg(input)
+        .arg("-o")
+        .arg(&out)
+        .arg("--profile")
+        .arg(profile)
+        .args(extra)
+        .assert()
+        .success();
+    let stderr = String::from_utf8_lossy(&assert.get_output().stderr).into_owned();
+    (std::fs::read_to_string(&out).unwrap(), stderr)
+}
+
+#[test]
+fn klipper_input_shaper_is_switched_off_for_the_shaped_motion_and_restored_at_the_end() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = profile_with(dir.path(), "creality-k1-max", |v| {
+        v["firmware"]["input_shaper"] = serde_json::json!({
+            "x": {"type": "mzv", "frequency_hz": 58.0, "damping_ratio": 0.1},
+            "y": {"type": "ei", "frequency_hz": 42.5}
+        });
+    });
+    let off_report = dir.path().join("off.json");
+    let (text, stderr) = shape(
+        &sample("benchy-layers.gcode"),
+        &p,
+        &["-q", "--report", off_report.to_str().unwrap()],
+    );
+    assert!(!stderr.contains("warning"), "{stderr}");
+    let lines: Vec<&str> = text.lines().collect();
+    let off = lines
+        .iter()
+        .position(|l| *l == "SET_INPUT_SHAPER SHAPER_FREQ_X=0 SHAPER_FREQ_Y=0")
+        .expect("switched off");
+    // Before any shaped segment, after no x/y motion of the input.
+    let first_segment = lines
+        .iter()
+        .position(|l| l.starts_with("G1 X") || l.starts_with("G1 Y"))
+        .unwrap();
+    assert!(off < first_segment);
+    // Restored as configured (the default damping ratio 0.1 where none is given), after
+    // the last line.
+    assert_eq!(
+        *lines.last().unwrap(),
+        "SET_INPUT_SHAPER SHAPER_TYPE_X=mzv SHAPER_FREQ_X=58 DAMPING_RATIO_X=0.1 SHAPER_TYPE_Y=ei SHAPER_FREQ_Y=42.5 DAMPING_RATIO_Y=0.1"
+    );
+    // Kept on: nothing about the shaper is written, and the report's virtual printer
+    // shapes the shaped file with it, as the firmware will: the command shaped twice.
+    let keep_report = dir.path().join("keep.json");
+    let (text, _) = shape(
+        &sample("benchy-layers.gcode"),
+        &p,
+        &[
+            "-q",
+            "--firmware-shaper",
+            "keep",
+            "--report",
+            keep_report.to_str().unwrap(),
+        ],
+    );
+    assert!(!text.contains("SET_INPUT_SHAPER"));
+    let read = |p: &Path| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
+    };
+    let (off, keep) = (read(&off_report), read(&keep_report));
+    assert_eq!(off["shaped_file_firmware_shaper"], "off");
+    assert_eq!(keep["shaped_file_firmware_shaper"], "kept");
+    assert_eq!(off["segments"]["firmware_shaper"], "off");
+    assert_eq!(keep["segments"]["firmware_shaper"], "kept");
+    let rms = |r: &serde_json::Value| r["shaped"]["contour"]["rms_um"].as_f64().unwrap();
+    // The same peer both times; shaping twice is much worse than shaping once.
+    assert_eq!(off["firmware_shaper"], keep["firmware_shaper"]);
+    assert!(
+        rms(&keep) > 2.0 * rms(&off),
+        "{} vs {}",
+        rms(&keep),
+        rms(&off)
+    );
+}
+
+#[test]
+fn marlin_m593_is_switched_off_per_axis_and_the_files_own_shaper_lines_are_answered() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = profile_with(dir.path(), "prusa-mk3s", |v| {
+        v["firmware"]["input_shaper"] =
+            serde_json::json!({"x": {"type": "zv", "frequency_hz": 52.0, "damping_ratio": 0.15}});
+    });
+    // A file that sets the firmware's shaper itself half way.
+    let src = std::fs::read_to_string(sample("cube.gcode")).unwrap();
+    let mut lines: Vec<&str> = src.lines().collect();
+    let mid = lines.len() / 2;
+    lines.insert(mid, "M593 X F40 D0.1 ; the slicer's own shaper setting");
+    let input = dir.path().join("in.gcode");
+    std::fs::write(&input, lines.join("\n")).unwrap();
+    let (text, _) = shape(&input, &p, &["-q", "--controller", "fbs"]);
+    let out: Vec<&str> = text.lines().collect();
+    assert_eq!(out.iter().filter(|l| **l == "M593 X F0").count(), 2);
+    let own = out
+        .iter()
+        .position(|l| l.starts_with("M593 X F40"))
+        .unwrap();
+    assert_eq!(out[own + 1], "M593 X F0", "switched off again right after");
+    assert_eq!(*out.last().unwrap(), "M593 X F52 D0.15");
+}
+
+#[test]
+fn a_profile_that_does_not_say_gets_one_warning_naming_the_command() {
+    let (text, stderr) = shape(
+        &sample("cube.gcode"),
+        &root().join("machine-profiles/creality-k1-max.json"),
+        &[],
+    );
+    assert_eq!(
+        stderr.matches("warning: the profile").count(),
+        1,
+        "{stderr}"
+    );
+    assert!(stderr.contains("SET_INPUT_SHAPER SHAPER_FREQ_X=0 SHAPER_FREQ_Y=0"));
+    assert!(
+        !text.contains("SET_INPUT_SHAPER"),
+        "nothing to restore: nothing written"
+    );
+}
+
+#[test]
+fn retractions_and_z_moves_are_written_as_sliced_with_x_and_y_standing_still() {
+    let (text, _) = shape(
+        &sample("benchy-layers.gcode"),
+        &root().join("machine-profiles/creality-k1-max.json"),
+        &["-q"],
+    );
+    let src = std::fs::read_to_string(sample("benchy-layers.gcode")).unwrap();
+    // Every extruder-only and z-only line of the input, in order, as the slicer wrote it.
+    let still = |l: &&str| {
+        let t = l.split(';').next().unwrap().trim();
+        (t.starts_with("G1 ") || t.starts_with("G0 "))
+            && !t.contains('X')
+            && !t.contains('Y')
+            && (t.contains('E') || t.contains('Z'))
+    };
+    let want: Vec<&str> = src.lines().filter(still).collect();
+    let got: Vec<&str> = text.lines().filter(still).collect();
+    assert!(want.len() > 50);
+    let mut it = got.iter();
+    for w in &want {
+        assert!(it.any(|g| g == w), "{w:?} missing or out of order");
+    }
+}
+
+#[test]
+fn the_report_says_where_the_commands_accuracy_goes() {
+    let dir = tempfile::tempdir().unwrap();
+    let report = dir.path().join("r.json");
+    let (_, _) = shape(
+        &sample("benchy-layers.gcode"),
+        &root().join("machine-profiles/creality-k1-max.json"),
+        &["-q", "--report", report.to_str().unwrap()],
+    );
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    let e = &r["segments"]["error_by_cause"];
+    let rms = |v: &serde_json::Value| v["rms_um"].as_f64().unwrap();
+    let (command, written, firmware) = (
+        rms(&e["command"]["contour"]),
+        rms(&e["as_written"]),
+        rms(&e["firmware"]),
+    );
+    assert!(command > 0.0 && written > 0.0 && firmware > 0.0);
+    // The last stage is the report's own shaped run.
+    assert_eq!(firmware, rms(&r["shaped"]["contour"]));
+    // Each step's share is the root of the difference of the mean squares.
+    let share = |a: f64, b: f64| (b * b - a * a).max(0.0).sqrt();
+    assert!((e["segments_um"].as_f64().unwrap() - share(command, written)).abs() < 1e-9);
+    assert!((e["firmware_um"].as_f64().unwrap() - share(written, firmware)).abs() < 1e-9);
+    assert!(e["holds_um"].as_f64().unwrap() >= 0.0);
+    // Near-hold and elsewhere samples partition the command's printing samples.
+    let n = |v: &serde_json::Value| v["samples"].as_u64().unwrap();
+    assert_eq!(
+        n(&e["command"]["contour_near_holds"]) + n(&e["command"]["contour_elsewhere"]),
+        n(&e["command"]["contour"])
+    );
+    assert_eq!(r["segments"]["firmware_shaper"], "unknown");
+}
+
+#[test]
+fn a_climbing_segment_never_asks_z_to_go_faster_than_the_firmware_allows() {
+    // The OrcaSlicer K1 Max file's travels lift z while they move (a slope of z over x/y):
+    // no shaped segment may ask for more z speed than max_z_velocity (20 mm/s).
+    let f = root().join("tests/data/gcode/orcaslicer-2.3.0b2_k1max_klipper.gcode");
+    let (text, _) = shape(
+        &f,
+        &root().join("machine-profiles/creality-k1-max.json"),
+        &["-q", "--controller", "fbs"],
+    );
+    bin()
+        .arg("verify")
+        .arg("-")
+        .write_stdin(text)
+        .arg("--profile")
+        .arg(root().join("machine-profiles/creality-k1-max.json"))
+        .arg("--original")
+        .arg(&f)
+        .assert()
+        .stdout(predicate::str::contains("axis_feedrate").not())
+        .stderr(predicate::str::contains("axis_feedrate").not());
+}
