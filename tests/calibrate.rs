@@ -130,6 +130,26 @@ fn round_trip(c: &Case) -> Value {
     let r: Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
     let f: Value = serde_json::from_str(&std::fs::read_to_string(&fitted).unwrap()).unwrap();
     assert!(f["calibration"].is_object());
+    // The firmware shaper it would configure, per identified axis: Klipper's pick (the
+    // fit report's) when there is one, at a frequency near the fitted one.
+    for (axis, a) in r["axes"].as_object().unwrap() {
+        let s = &f["firmware"]["input_shaper"][axis];
+        let kind = s["type"].as_str().unwrap();
+        assert!(
+            ["zv", "mzv", "ei", "2hump_ei", "3hump_ei"].contains(&kind),
+            "{axis}: {s}"
+        );
+        let fs = s["frequency_hz"].as_f64().unwrap();
+        let fa = a["frequency_hz"].as_f64().unwrap();
+        assert!(
+            fs > 0.5 * fa && fs < 2.0 * fa,
+            "{axis}: shaper {fs} Hz, mode {fa} Hz"
+        );
+        if let Some(pick) = a["klipper_shaper"]["recommended"].as_object() {
+            assert_eq!(pick["shaper"].as_str(), Some(kind), "{axis}");
+        }
+        assert_eq!(s["damping_ratio"].as_f64(), Some(0.1));
+    }
     r
 }
 

@@ -724,5 +724,31 @@ pub fn fitted_profile(base: &serde_json::Value, report: &FitReport) -> serde_jso
         );
     }
     v["calibration"] = serde_json::Value::Object(cal);
+    // The shaper the firmware would be configured with from this recording: what Klipper's
+    // SHAPER_CALIBRATE picks from the same spectrum, or (without one) MZV at the fitted
+    // frequency, Klipper's most frequent pick. The main job's peer is this shaper, and the
+    // shaped file turns it off for the shaped motion (docs/SHAPING.md).
+    for a in &report.axes {
+        let (kind, frequency_hz, source) = match &a.klipper_shaper {
+            Some(k) => (
+                k.recommended.shaper,
+                k.recommended.frequency_hz,
+                "Klipper's SHAPER_CALIBRATE pick from the recording's spectrum",
+            ),
+            None => ("mzv", a.frequency_hz, "MZV at the fitted frequency"),
+        };
+        if !v["firmware"].is_object() {
+            v["firmware"] = serde_json::json!({});
+        }
+        if !v["firmware"]["input_shaper"].is_object() {
+            v["firmware"]["input_shaper"] = serde_json::json!({});
+        }
+        v["firmware"]["input_shaper"][a.axis] = serde_json::json!({
+            "type": kind,
+            "frequency_hz": (frequency_hz * 10.0).round() / 10.0,
+            "damping_ratio": crate::profile::DEFAULT_SHAPER_DAMPING_RATIO,
+        });
+        v["calibration"][a.axis]["firmware_shaper"] = source.into();
+    }
     v
 }
