@@ -262,7 +262,7 @@ impl Job {
                 }
                 let kept = model.observable_effects();
                 let what = if kept.is_empty() {
-                    "none: no measured static force".into()
+                    "no static force (none measured): the offset is the command leading the axis through slow accelerations".into()
                 } else {
                     format!("the profile's {kept}")
                 };
