@@ -992,13 +992,8 @@ pub fn profile_firmware_shapers(
     else {
         return Ok(None);
     };
-    let design = |s: &Option<crate::profile::FirmwareShaper>| {
-        design_peer(&s.as_ref().map(|s| PeerShaper {
-            kind: s.kind.clone(),
-            frequency_hz: s.frequency_hz,
-            damping_ratio: s.damping_ratio,
-        }))
-    };
+    let design =
+        |s: &Option<crate::profile::FirmwareShaper>| design_peer(&s.as_ref().map(PeerShaper::from));
     Ok(Some([design(&a[0])?, design(&a[1])?]))
 }
 
@@ -1401,6 +1396,16 @@ pub struct PeerShaper {
     pub damping_ratio: f64,
 }
 
+impl From<&crate::profile::FirmwareShaper> for PeerShaper {
+    fn from(s: &crate::profile::FirmwareShaper) -> PeerShaper {
+        PeerShaper {
+            kind: s.kind.clone(),
+            frequency_hz: s.frequency_hz,
+            damping_ratio: s.damping_ratio,
+        }
+    }
+}
+
 /// Per-axis shaper settings of a peer run (`null` for an axis the firmware does not shape).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct PeerShapers {
@@ -1441,18 +1446,11 @@ fn peer_candidates(profile: &Profile) -> (String, Vec<PeerShapers>) {
         .as_ref()
         .filter(|a| a.iter().any(Option::is_some))
     {
-        let peer = |a: &Option<crate::profile::FirmwareShaper>| {
-            a.as_ref().map(|a| PeerShaper {
-                kind: a.kind.clone(),
-                frequency_hz: a.frequency_hz,
-                damping_ratio: a.damping_ratio,
-            })
-        };
         return (
             "profile".into(),
             vec![PeerShapers {
-                x: peer(x),
-                y: peer(y),
+                x: x.as_ref().map(PeerShaper::from),
+                y: y.as_ref().map(PeerShaper::from),
             }],
         );
     }

@@ -67,17 +67,25 @@ pub enum FirmwareShaperMode {
     Keep,
 }
 
-/// The lines that switch the firmware's input shaper off on the axes the profile says it
-/// shapes (none when the profile does not say).
-pub fn shaper_off_lines(profile: &Profile) -> Vec<String> {
+/// The axes (`"X"`, `"Y"`) the profile's `firmware.input_shaper` shapes, with their
+/// settings (none when the profile does not say or names none).
+fn configured_shapers(profile: &Profile) -> Vec<(&'static str, &crate::profile::FirmwareShaper)> {
     let Some(axes) = &profile.firmware.input_shaper else {
         return Vec::new();
     };
-    let on: Vec<&str> = ["X", "Y"]
+    ["X", "Y"]
         .into_iter()
         .zip(axes)
-        .filter(|(_, s)| s.is_some())
-        .map(|(a, _)| a)
+        .filter_map(|(a, s)| s.as_ref().map(|s| (a, s)))
+        .collect()
+}
+
+/// The lines that switch the firmware's input shaper off on the axes the profile says it
+/// shapes (none when the profile does not say).
+pub fn shaper_off_lines(profile: &Profile) -> Vec<String> {
+    let on: Vec<&str> = configured_shapers(profile)
+        .iter()
+        .map(|(a, _)| *a)
         .collect();
     if on.is_empty() {
         return Vec::new();
@@ -97,14 +105,7 @@ pub fn shaper_off_lines(profile: &Profile) -> Vec<String> {
 
 /// The lines that restore the firmware's input shaper as the profile configures it.
 pub fn shaper_restore_lines(profile: &Profile) -> Vec<String> {
-    let Some(axes) = &profile.firmware.input_shaper else {
-        return Vec::new();
-    };
-    let on: Vec<(&str, &crate::profile::FirmwareShaper)> = ["X", "Y"]
-        .into_iter()
-        .zip(axes)
-        .filter_map(|(a, s)| s.as_ref().map(|s| (a, s)))
-        .collect();
+    let on = configured_shapers(profile);
     if on.is_empty() {
         return Vec::new();
     }
