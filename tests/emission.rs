@@ -227,15 +227,162 @@ fn a_climbing_segment_never_asks_z_to_go_faster_than_the_firmware_allows() {
         &root().join("machine-profiles/creality-k1-max.json"),
         &["-q", "--controller", "fbs"],
     );
+    let dir = tempfile::tempdir().unwrap();
+    let shaped = dir.path().join("s.gcode");
+    std::fs::write(&shaped, &text).unwrap();
     bin()
         .arg("verify")
-        .arg("-")
-        .write_stdin(text)
+        .arg(&shaped)
         .arg("--profile")
         .arg(root().join("machine-profiles/creality-k1-max.json"))
         .arg("--original")
         .arg(&f)
         .assert()
+        .success()
         .stdout(predicate::str::contains("axis_feedrate").not())
         .stderr(predicate::str::contains("axis_feedrate").not());
+}
+
+/// Machine-coordinate moves of a shaped file's `G1` lines (absolute X/Y/Z, M83 E).
+fn g1_words(line: &str) -> Option<Vec<(char, f64)>> {
+    let t = line.split(';').next().unwrap().trim();
+    if !t.starts_with("G1 ") {
+        return None;
+    }
+    Some(
+        t.split_whitespace()
+            .skip(1)
+            .map(|w| (w.chars().next().unwrap(), w[1..].parse().unwrap()))
+            .collect(),
+    )
+}
+
+#[test]
+fn a_travel_that_changes_layer_lifts_first_and_lowers_last() {
+    // Klipper caps a move's acceleration at max_z_accel · length / |Δz|: a layer-change
+    // travel climbing 0.2 mm over 6 mm would get 15 000 mm/s² instead of the shaped
+    // segments' 320 000, and smooth the controllers' command away. The z change is taken
+    // out: a z-only move before the x/y motion when it climbs, after it when it descends.
+    let dir = tempfile::tempdir().unwrap();
+    let f = dir.path().join("layers.gcode");
+    let mut g = String::from("G21\nG90\nM83\nG1 Z0.2 F600\nG1 X100 Y100 F12000\n");
+    let square = |g: &mut String, z_label: &str| {
+        g.push_str(&format!("; layer {z_label}\nG1 F6000\n"));
+        for (x, y) in [(130, 100), (130, 130), (100, 130), (100, 100)] {
+            g.push_str(&format!("G1 X{x} Y{y} E1.2\n"));
+        }
+        g.push_str("G1 E-0.8 F2400\n");
+    };
+    square(&mut g, "1");
+    // Climbs while it moves (a layer change), then descends while it moves (the end of a
+    // slope lift).
+    g.push_str("G1 X106 Y100 Z0.4 F30000\nG1 E0.8 F2400\n");
+    square(&mut g, "2");
+    g.push_str("G1 Z1.0 F600\nG1 X130 Y110 Z0.6 F30000\nG1 E0.8 F2400\nG1 X100 Y110 E1.2 F6000\n");
+    std::fs::write(&f, &g).unwrap();
+    let report = dir.path().join("r.json");
+    let k1 = root().join("machine-profiles/creality-k1-max.json");
+    let (text, _) = shape(&f, &k1, &["-q", "--report", report.to_str().unwrap()]);
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    assert_eq!(r["segments"]["lifts"], 2, "{}", r["segments"]);
+    assert!(r["segments"]["lift_time_s"].as_f64().unwrap() > 0.02);
+    assert!(
+        r["firmware"]["shaped_vs_command_pct"]
+            .as_f64()
+            .unwrap()
+            .abs()
+            < 1.0,
+        "{}",
+        r["firmware"]
+    );
+    // No segment moves x/y and z together.
+    let moves: Vec<Vec<(char, f64)>> = text.lines().filter_map(g1_words).collect();
+    let has = |m: &[(char, f64)], c: char| m.iter().any(|w| w.0 == c);
+    assert!(
+        !moves
+            .iter()
+            .any(|m| has(m, 'Z') && (has(m, 'X') || has(m, 'Y'))),
+        "a segment moves x/y and z together"
+    );
+    // The climb to 0.4 comes while x/y stand at the first layer's end (100, 100), within
+    // the command's settling; the descent to 0.6 comes once x/y are at (130, 110).
+    let lines: Vec<&str> = text.lines().collect();
+    let xy_before = |i: usize| -> (f64, f64) {
+        let (mut x, mut y) = (f64::NAN, f64::NAN);
+        for l in &lines[..i] {
+            for (c, v) in g1_words(l).unwrap_or_default() {
+                match c {
+                    'X' => x = v,
+                    'Y' => y = v,
+                    _ => {}
+                }
+            }
+        }
+        (x, y)
+    };
+    let z_only = |z: f64| {
+        lines
+            .iter()
+            .position(|l| g1_words(l).is_some_and(|m| m.first() == Some(&('Z', z))))
+    };
+    let climb = z_only(0.4).expect("the climb");
+    let (x, y) = xy_before(climb);
+    assert!(
+        (x - 100.0).abs() < 0.1 && (y - 100.0).abs() < 0.1,
+        "climb at {x}, {y}"
+    );
+    let descent = z_only(0.6).expect("the descent");
+    let (x, y) = xy_before(descent);
+    assert!(
+        (x - 130.0).abs() < 0.1 && (y - 110.0).abs() < 0.1,
+        "descent at {x}, {y}"
+    );
+    // At the z limit (20 mm/s), as the firmware runs a z-only move.
+    assert!(lines[climb].ends_with(" F1200"), "{}", lines[climb]);
+    // The firmware accepts every line.
+    let shaped = dir.path().join("s.gcode");
+    std::fs::write(&shaped, &text).unwrap();
+    bin()
+        .arg("verify")
+        .arg(&shaped)
+        .arg("--profile")
+        .arg(&k1)
+        .arg("--original")
+        .arg(&f)
+        .assert()
+        .success();
+}
+
+#[test]
+fn comments_between_motion_lines_do_not_cut_the_segments() {
+    // Slicers write `; LINE_WIDTH` and `G1 F…` before every short gap-fill line; each
+    // once ended the run of segments, so a stretch of them cost a segment per line where
+    // the byte budget is tightest. Now the segments merge across them; the comments come
+    // out in order, between segments.
+    let dir = tempfile::tempdir().unwrap();
+    let f = dir.path().join("notes.gcode");
+    let mut g = String::from("G21\nG90\nM83\nG1 X10 Y50 F6000\nG1 X20 Y50 E0.5 F6000\n");
+    for k in 0..60 {
+        g.push_str(&format!("; LINE_WIDTH: 0.{}\nG1 F6000\n", 400 + k));
+        g.push_str(&format!("G1 X{} Y50 E0.05\n", 20 + 2 * (k + 1)));
+    }
+    g.push_str("G1 E-0.8 F2400\n");
+    std::fs::write(&f, &g).unwrap();
+    let (text, _) = shape(
+        &f,
+        &root().join("machine-profiles/creality-k1-max.json"),
+        &["-q", "--controller", "fbs"],
+    );
+    let comments: Vec<&str> = text
+        .lines()
+        .filter(|l| l.starts_with("; LINE_WIDTH"))
+        .collect();
+    let want: Vec<String> = (0..60)
+        .map(|k| format!("; LINE_WIDTH: 0.{}", 400 + k))
+        .collect();
+    assert_eq!(comments, want);
+    // A straight line at constant speed: far fewer segments than lines (the command
+    // rings only where the speed changes).
+    let segments = text.lines().filter(|l| l.starts_with("G1 X")).count();
+    assert!(segments < 40, "{segments} segments for 61 lines");
 }

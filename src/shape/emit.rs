@@ -12,7 +12,21 @@
 
 use std::io::{self, Write};
 
+use crate::gcode::{write_line, LineEnding};
 use crate::plan::CoordFrame;
+
+/// A line without a command (a comment, a blank line) met inside a run of motion lines: it
+/// does not end the run (the segments may merge across it) and is written after the
+/// segment that reaches the point before it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Note {
+    /// How many of the run's points come before it.
+    pub after_points: usize,
+    /// The line as read.
+    pub bytes: Vec<u8>,
+    /// Its line ending.
+    pub ending: LineEnding,
+}
 
 /// One point of the shaped command: time (s, original timeline or tail time) and the
 /// machine position `[x, y, z, e]` (mm) the segment ending there reaches.
@@ -302,24 +316,64 @@ impl SegmentWriter {
 
     /// Tells the writer the firmware is now at `pos` (after an original line ran).
     pub fn moved_to(&mut self, pos: [f64; 4], frame: &CoordFrame) {
-        self.last = pos;
         let unit = if frame.inches { 25.4 } else { 1.0 };
-        self.last_file = std::array::from_fn(|i| (pos[i] - frame.offset_mm[i]) / unit);
+        let step = 10f64.powi(-(XYZ_DECIMALS as i32));
+        for (i, &p) in pos.iter().enumerate() {
+            let v = (p - frame.offset_mm[i]) / unit;
+            // An axis the line left where the last segment put it keeps the value written
+            // there (the firmware is at the rounded coordinate): the next segment then
+            // repeats no X or Y word for nothing.
+            let kept = i < 3
+                && p == self.last[i]
+                && !self.last_file[i].is_nan()
+                && (self.last_file[i] - v).abs() <= 0.5 * step;
+            if !kept {
+                self.last_file[i] = v;
+            }
+        }
+        self.last = pos;
         self.e_file_exact = self.last_file[3];
     }
 
     /// Merges `points` (after the writer's current position, at time `t_from_s`) into as
-    /// few segments as the tolerance allows and writes them; appends the (start, end)
-    /// times of each written line to `spans`.
+    /// few segments as the tolerance allows and writes them; appends the output line and
+    /// the (start, end) times of each written segment or dwell to `spans`.
     pub fn write_points<W: Write>(
         &mut self,
         out: &mut W,
         t_from_s: f64,
         points: &[Point],
         frame: &CoordFrame,
-        spans: &mut Vec<(f64, f64)>,
+        spans: &mut Vec<(u64, f64, f64)>,
         shaped_clock_s: &mut f64,
     ) -> io::Result<()> {
+        self.write_points_with_notes(out, t_from_s, points, &[], frame, spans, shaped_clock_s)
+    }
+
+    /// [`SegmentWriter::write_points`] with the run's [`Note`]s (in order) written between
+    /// the segments, each after the first segment that reaches the point before it.
+    #[allow(clippy::too_many_arguments)]
+    pub fn write_points_with_notes<W: Write>(
+        &mut self,
+        out: &mut W,
+        t_from_s: f64,
+        points: &[Point],
+        notes: &[Note],
+        frame: &CoordFrame,
+        spans: &mut Vec<(u64, f64, f64)>,
+        shaped_clock_s: &mut f64,
+    ) -> io::Result<()> {
+        let mut notes = notes.iter().peekable();
+        // The notes due once the points up to index `reached` are written.
+        let mut write_notes =
+            |w: &mut SegmentWriter, out: &mut W, reached: usize| -> io::Result<()> {
+                while let Some(n) = notes.next_if(|n| n.after_points <= reached + 1) {
+                    write_line(out, &n.bytes, n.ending)?;
+                    w.lines_out += 1;
+                    w.spend(n.bytes.len() + n.ending.as_bytes().len());
+                }
+                Ok(())
+            };
         let mut anchor = Point {
             t_s: t_from_s,
             pos: self.last,
@@ -340,9 +394,10 @@ impl SegmentWriter {
             if barrier == Some(i) {
                 let end = points[i];
                 if let Wrote::Line = self.segment(out, &anchor, &end, frame, shaped_clock_s)? {
-                    spans.push((anchor.t_s, end.t_s));
+                    spans.push((self.lines_out, anchor.t_s, end.t_s));
                 }
                 anchor = end;
+                write_notes(self, out, i)?;
                 i += 1;
                 continue;
             }
@@ -399,15 +454,17 @@ impl SegmentWriter {
             let end = points[j];
             match self.segment(out, &anchor, &end, frame, shaped_clock_s)? {
                 Wrote::Line => {
-                    spans.push((anchor.t_s, end.t_s));
+                    spans.push((self.lines_out, anchor.t_s, end.t_s));
                     anchor = end;
                 }
                 // Standing still: the time goes to the next segment (a dwell would make
                 // Klipper flush its look-ahead and stop the machine).
                 Wrote::Carried => anchor.pos = end.pos,
             }
+            write_notes(self, out, j)?;
             i = j + 1;
         }
+        write_notes(self, out, usize::MAX - 1)?;
         if points.last().is_some_and(|p| p.t_s > anchor.t_s) {
             // Still time at the very end with nothing to carry it: not written.
             self.still_dropped_s += points[points.len() - 1].t_s - anchor.t_s;
@@ -679,7 +736,7 @@ mod tests {
             .unwrap();
         let text = String::from_utf8(out).unwrap();
         assert_eq!(text, "G1 X5 Y0 E.2 F3000\n");
-        assert_eq!(spans, vec![(0.0, 0.1)]);
+        assert_eq!(spans, vec![(1, 0.0, 0.1)]);
     }
 
     #[test]

@@ -220,6 +220,14 @@ pub struct ShapeStats {
     /// x/y settling written before holds where the path had just stopped (s): print time
     /// the shaped file adds.
     pub hold_rest_s: f64,
+    /// Travels whose z change was taken out of their x/y motion and written as a z move of
+    /// its own (lift first, lower last: the firmware would otherwise cap the shaped
+    /// segments' acceleration at its z limit), and the print time those z moves add (s).
+    pub lifts: u64,
+    /// s.
+    pub lift_time_s: f64,
+    /// Such travels left as they are because the print-time share for lifts was spent.
+    pub lifts_not_split: u64,
     /// `G1 F…` lines of the input left out (the segments carry their own feedrates).
     pub feed_lines_dropped: u64,
     /// Settling tails written before sync points, and their total time (s).
@@ -513,6 +521,16 @@ fn is_feed_only(bytes: &[u8]) -> bool {
         && st.has(b'F')
 }
 
+/// Whether a line has no command (a comment, a blank line).
+fn is_note(bytes: &[u8]) -> bool {
+    let mut st = Statement::default();
+    lex_line(bytes, &mut st).is_ok()
+        && st.command.is_none()
+        && st.words.is_empty()
+        && st.params.is_empty()
+        && st.line_number.is_none()
+}
+
 /// Whether a stop makes the firmware flush its look-ahead (in Klipper's batch runs: heater
 /// waits do not wait, unknown macros and tool changes queue nothing).
 fn flushes_firmware(reason: StopReason) -> bool {
@@ -643,12 +661,108 @@ struct MoveEntry {
     /// For a hold: the rest on the x/y clock after it, where the command may start ahead
     /// of the path (s).
     lead_s: f64,
+    /// For a hold that stands for no original time (a travel's z change taken out of it):
+    /// its duration on the x/y clock (s); on the original clock it is an instant.
+    extra_s: f64,
+    /// A travel's z change taken out of it ([`LiftRule`]): the z-only hold, and whether it
+    /// comes before the x/y motion (climbing) or after it (descending).
+    lift: Option<Box<(MoveEntry, bool)>>,
 }
 
 impl MoveEntry {
-    /// The time on the x/y command's clock at which this move is complete.
+    /// The time on the x/y command's clock at which this move is complete (with the z move
+    /// taken out of it, when that comes after).
     fn xy_end_s(&self) -> f64 {
-        self.pm.t_start_s + self.pm.curve.duration_s + self.shift_s + self.rest_s + self.lead_s
+        let own = if self.extra_s > 0.0 {
+            self.pm.t_start_s + self.shift_s + self.rest_s + self.extra_s + self.lead_s
+        } else {
+            self.pm.t_start_s + self.pm.curve.duration_s + self.shift_s + self.rest_s + self.lead_s
+        };
+        match &self.lift {
+            Some(l) if !l.1 => own.max(l.0.xy_end_s()),
+            _ => own,
+        }
+    }
+}
+
+/// When a travel's z change is taken out of its x/y motion. Firmware caps a move's
+/// acceleration at its z limit scaled by the move's length over its z distance (Klipper's
+/// `max_z_accel · move_d / |z_d|`, Marlin's per-axis limits); a layer-change travel that
+/// climbs 0.2 mm over 5 mm is capped at 25× the z acceleration, far below what the shaped
+/// segments need — the firmware would smooth the controllers' command away and the head
+/// rings where the print resumes. Such a travel is split: a z-only move (at the z limits,
+/// a hold of the x/y command) before it when it climbs, after it when it descends, as a
+/// slicer's "lift first, lower last" z hop does. Arcs and moves that extrude keep their z.
+#[derive(Debug, Clone, Copy)]
+struct LiftRule {
+    z_velocity_mm_s: f64,
+    z_accel_mm_s2: f64,
+    z_jerk_mm_s3: f64,
+    /// The acceleration the shaped file sets for x/y (mm/s²).
+    shaped_accel_mm_s2: f64,
+}
+
+/// Share of the print time the z moves taken out of travels may add (0.5 %), and how
+/// much may be saved up (s).
+const LIFT_SHARE: f64 = 0.005;
+const LIFT_TOKENS_MAX_S: f64 = 1.0;
+
+impl LiftRule {
+    fn new(model: &Profile, law: Law) -> LiftRule {
+        let z = &model.axes.z;
+        LiftRule {
+            z_velocity_mm_s: z.velocity_mm_s,
+            z_accel_mm_s2: z.acceleration_mm_s2,
+            // Firmware runs a z move at constant acceleration.
+            z_jerk_mm_s3: if law == Law::SCurve {
+                z.jerk_mm_s3
+            } else {
+                1e12
+            },
+            shaped_accel_mm_s2: shaped_limits(model).acceleration_mm_s2,
+        }
+    }
+
+    /// Whether `mv` is a travel whose z change caps the firmware's acceleration below the
+    /// one set for the shaped segments.
+    fn splits(&self, mv: &crate::plan::Move) -> bool {
+        let d = mv.delta();
+        let xy = d[0].hypot(d[1]);
+        mv.kind == MoveKind::Travel
+            && !mv.arc
+            && d[3] == 0.0
+            && xy > 0.0
+            && d[2] != 0.0
+            && self.z_accel_mm_s2 * mv.length_mm / d[2].abs() < self.shaped_accel_mm_s2
+    }
+
+    /// The z-only move of travel `mv`, from rest to rest at the z limits, starting at
+    /// `t_s` on the original clock, where x/y stand (at the travel's start when it climbs,
+    /// its end when it descends).
+    fn z_move(&self, mv: &crate::plan::Move, t_s: f64) -> PlannedMove {
+        let climbs = mv.end[2] > mv.start[2];
+        let at = if climbs { mv.start } else { mv.end };
+        let dz = (mv.end[2] - mv.start[2]).abs();
+        let v = self.z_velocity_mm_s.min(mv.feed_mm_s.max(1e-6));
+        let mut z = *mv;
+        z.start = [at[0], at[1], mv.start[2], at[3]];
+        z.end = [at[0], at[1], mv.end[2], at[3]];
+        z.length_mm = dz;
+        z.max_velocity_mm_s = v;
+        z.max_accel_mm_s2 = self.z_accel_mm_s2;
+        z.max_jerk_mm_s3 = self.z_jerk_mm_s3;
+        PlannedMove {
+            curve: crate::plan::scurve::SCurve::plan(
+                dz,
+                0.0,
+                0.0,
+                v,
+                self.z_accel_mm_s2,
+                self.z_jerk_mm_s3,
+            ),
+            mv: z,
+            t_start_s: t_s,
+        }
     }
 }
 
@@ -735,6 +849,11 @@ struct Engine<'w, W: Write, M: Write> {
     /// Rest time the holds may still take (s), and the original time it was counted at.
     rest_tokens_s: f64,
     rest_clock_s: f64,
+    /// When a travel's z change is taken out of it; the print time it may still add (s),
+    /// and the original time that was counted at.
+    lift_rule: LiftRule,
+    lift_tokens_s: f64,
+    lift_clock_s: f64,
     /// Points of consecutive motion lines not yet written, from `run_t0` (s), in the frame
     /// `run_frame` (the frame after the run: `run_frame_after`).
     run: Vec<Point>,
@@ -743,7 +862,9 @@ struct Engine<'w, W: Write, M: Write> {
     run_frame_after: CoordFrame,
     stats: ShapeStats,
     cmd_buf: Vec<[f64; 2]>,
-    spans: Vec<(f64, f64)>,
+    spans: Vec<(u64, f64, f64)>,
+    /// Lines without a command met inside the pending run, written between its segments.
+    run_notes: Vec<emit::Note>,
     /// Where the planned command goes, with its reference ([`CommandRecord`]), if asked.
     trace: Option<&'w mut dyn Write>,
     /// Reference samples pushed whose command has not come yet: x, y, printing, hold.
@@ -870,6 +991,9 @@ pub fn shape_reader_traced<'w, R: BufRead, W: Write, M: Write>(
         settle_s: opts.settle_s.max(0.0),
         rest_tokens_s: REST_TOKENS_MAX * opts.settle_s.max(0.0),
         rest_clock_s: 0.0,
+        lift_rule: LiftRule::new(model, Law::of_profile(model)),
+        lift_tokens_s: LIFT_TOKENS_MAX_S,
+        lift_clock_s: 0.0,
         run: Vec::new(),
         run_t0: 0.0,
         run_frame: interp.frame(),
@@ -886,6 +1010,7 @@ pub fn shape_reader_traced<'w, R: BufRead, W: Write, M: Write>(
         },
         cmd_buf: Vec::new(),
         spans: Vec::new(),
+        run_notes: Vec::new(),
         trace,
         trace_refs: VecDeque::new(),
         last_e: start[3],
@@ -1001,64 +1126,13 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                     self.still_since_s = pm.t_start_s + pm.curve.duration_s + self.shift_s;
                 }
                 PlanItem::Move(pm) if is_hold(&pm.mv) => {
-                    // x/y stand still while the firmware runs this move. Where the path has
-                    // only just stopped, the command first gets a rest to settle in (extra
-                    // time, within its share of the print); then it stands still from the
-                    // sample at or before the hold's start to the one at or after its end
-                    // (first-order hold between samples). The samples before are pushed,
-                    // their batches not yet solved: the controllers plan the stop and the
-                    // start around it.
-                    let (t0, d) = (pm.t_start_s, pm.curve.duration_s);
-                    self.rest_tokens_s = (self.rest_tokens_s
-                        + (t0 - self.rest_clock_s).max(0.0) * REST_SHARE)
-                        .min(REST_TOKENS_MAX * self.settle_s);
-                    self.rest_clock_s = t0;
-                    let still_s = (t0 + self.shift_s - self.still_since_s).max(0.0);
-                    let rest_s = (self.settle_s - still_s)
-                        .max(0.0)
-                        .min(self.rest_tokens_s.max(0.0));
-                    self.rest_tokens_s -= rest_s;
-                    // After it, the command may start ahead of the path (the inverse of the
-                    // axis leads a start from rest); where it does not move, no time is
-                    // written.
-                    let lead_s = self.settle_s;
-                    let x0 = (t0 + self.shift_s + rest_s) / self.ts;
-                    let x1 = x0 + d / self.ts;
-                    let (f0, f1) = (x0.floor().max(0.0) as i64, x1.ceil() as i64);
-                    self.shaper
-                        .hold(f0 - self.sample_index as i64, (f1 - f0 + 1) as usize);
-                    self.stats.holds += 1;
-                    self.stats.hold_time_s += d;
-                    self.sample(&xy_item)?;
-                    self.moves.push_back(MoveEntry {
-                        pm: pm.clone(),
-                        chunk: self.chunk_id,
-                        shift_s: self.shift_s,
-                        hold: true,
-                        rest_s,
-                        lead_s,
-                    });
-                    // The rests come around the hold on the x/y clock; what follows moves up.
-                    self.shift_s += rest_s + lead_s;
-                    self.last_ze = [pm.mv.end[2], pm.mv.end[3]];
+                    let entry = self.plan_hold(pm.clone(), 0.0)?;
+                    self.moves.push_back(entry);
                 }
-                PlanItem::Move(pm) => {
-                    self.sample(&xy_item)?;
-                    self.moves.push_back(MoveEntry {
-                        pm: pm.clone(),
-                        chunk: self.chunk_id,
-                        shift_s: self.shift_s,
-                        hold: false,
-                        rest_s: 0.0,
-                        lead_s: 0.0,
-                    });
-                    self.last_ze = [pm.mv.end[2], pm.mv.end[3]];
-                    self.rest_xy = [pm.mv.end[0], pm.mv.end[1]];
-                    let d = pm.mv.delta();
-                    if d[0] != 0.0 || d[1] != 0.0 {
-                        self.still_since_s = pm.t_start_s + pm.curve.duration_s + self.shift_s;
-                    }
+                PlanItem::Move(pm) if self.lift_rule.splits(&pm.mv) => {
+                    self.plan_lifted_travel(pm)?;
                 }
+                PlanItem::Move(pm) => self.plan_move(pm.clone(), None)?,
                 PlanItem::Dwell { t_s, .. } => {
                     self.end_chunk(*t_s + self.shift_s);
                     self.sample(&xy_item)?;
@@ -1070,6 +1144,134 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
             }
         }
         Ok(())
+    }
+
+    /// A hold: x/y stand still while the firmware runs `pm`. Where the path has only just
+    /// stopped, the command first gets a rest to settle in (extra time, within its share of
+    /// the print); then it stands still from the sample at or before the hold's start to
+    /// the one at or after its end (first-order hold between samples). The samples before
+    /// are pushed, their batches not yet solved: the controllers plan the stop and the
+    /// start around it. `extra_s` is the hold's duration when it stands for no original
+    /// time (a travel's z change taken out of it, [`LiftRule`]): the x/y clock moves on by
+    /// it too.
+    fn plan_hold(&mut self, pm: PlannedMove, extra_s: f64) -> Result<MoveEntry, ShapeError> {
+        let xy_item = self.on_xy_clock(&PlanItem::Move(pm.clone()));
+        let (t0, d) = (pm.t_start_s, pm.curve.duration_s);
+        self.rest_tokens_s = (self.rest_tokens_s + (t0 - self.rest_clock_s).max(0.0) * REST_SHARE)
+            .min(REST_TOKENS_MAX * self.settle_s);
+        self.rest_clock_s = t0;
+        let still_s = (t0 + self.shift_s - self.still_since_s).max(0.0);
+        let rest_s = (self.settle_s - still_s)
+            .max(0.0)
+            .min(self.rest_tokens_s.max(0.0));
+        self.rest_tokens_s -= rest_s;
+        // After it, the command may start ahead of the path (the inverse of the axis leads
+        // a start from rest); where it does not move, no time is written.
+        let lead_s = self.settle_s;
+        let x0 = (t0 + self.shift_s + rest_s) / self.ts;
+        let x1 = x0 + d / self.ts;
+        let (f0, f1) = (x0.floor().max(0.0) as i64, x1.ceil() as i64);
+        self.shaper
+            .hold(f0 - self.sample_index as i64, (f1 - f0 + 1) as usize);
+        self.stats.holds += 1;
+        self.stats.hold_time_s += d;
+        self.sample(&xy_item)?;
+        let entry = MoveEntry {
+            pm: pm.clone(),
+            chunk: self.chunk_id,
+            shift_s: self.shift_s,
+            hold: true,
+            rest_s,
+            lead_s,
+            extra_s,
+            lift: None,
+        };
+        // The rests come around the hold on the x/y clock; what follows moves up.
+        self.shift_s += rest_s + lead_s + extra_s;
+        self.last_ze = [pm.mv.end[2], pm.mv.end[3]];
+        Ok(entry)
+    }
+
+    /// A travel whose z change would cap the firmware's acceleration of its shaped
+    /// segments ([`LiftRule`]): the z change becomes a z-only hold of its own, before the
+    /// x/y motion when it climbs and after it when it descends (lift first, lower last),
+    /// if the print-time share for it allows; otherwise the travel is shaped as it is.
+    fn plan_lifted_travel(&mut self, pm: &PlannedMove) -> Result<(), ShapeError> {
+        let climbs = pm.mv.end[2] > pm.mv.start[2];
+        let t_at = if climbs {
+            pm.t_start_s
+        } else {
+            pm.t_start_s + pm.curve.duration_s
+        };
+        let lift = self.lift_rule.z_move(&pm.mv, t_at);
+        let d = lift.curve.duration_s;
+        self.lift_tokens_s = (self.lift_tokens_s
+            + (t_at - self.lift_clock_s).max(0.0) * LIFT_SHARE)
+            .min(LIFT_TOKENS_MAX_S);
+        self.lift_clock_s = t_at;
+        if d > self.lift_tokens_s {
+            self.stats.lifts_not_split += 1;
+            return self.plan_move(pm.clone(), None);
+        }
+        self.lift_tokens_s -= d;
+        self.stats.lifts += 1;
+        self.stats.lift_time_s += d;
+        let mut xy = pm.clone();
+        if climbs {
+            xy.mv.start[2] = pm.mv.end[2];
+            let l = self.plan_hold(lift, d)?;
+            self.plan_move(xy, Some(l))
+        } else {
+            xy.mv.end[2] = pm.mv.start[2];
+            // The x/y part first (its entry waits for the lift's), then the lift.
+            self.plan_move_then(xy, |e| e.plan_hold(lift, d))
+        }
+    }
+
+    /// A move with x/y motion (with the z move taken out of it before, `lift`).
+    fn plan_move(&mut self, pm: PlannedMove, lift: Option<MoveEntry>) -> Result<(), ShapeError> {
+        let entry = self.move_entry(pm)?;
+        self.moves.push_back(MoveEntry {
+            lift: lift.map(|l| Box::new((l, true))),
+            ..entry
+        });
+        Ok(())
+    }
+
+    /// A move with x/y motion followed by the z move taken out of it.
+    fn plan_move_then(
+        &mut self,
+        pm: PlannedMove,
+        after: impl FnOnce(&mut Self) -> Result<MoveEntry, ShapeError>,
+    ) -> Result<(), ShapeError> {
+        let entry = self.move_entry(pm)?;
+        let l = after(self)?;
+        self.moves.push_back(MoveEntry {
+            lift: Some(Box::new((l, false))),
+            ..entry
+        });
+        Ok(())
+    }
+
+    fn move_entry(&mut self, pm: PlannedMove) -> Result<MoveEntry, ShapeError> {
+        let xy_item = self.on_xy_clock(&PlanItem::Move(pm.clone()));
+        self.sample(&xy_item)?;
+        self.last_ze = [pm.mv.end[2], pm.mv.end[3]];
+        self.rest_xy = [pm.mv.end[0], pm.mv.end[1]];
+        let d = pm.mv.delta();
+        if d[0] != 0.0 || d[1] != 0.0 {
+            self.still_since_s = pm.t_start_s + pm.curve.duration_s + self.shift_s;
+        }
+        Ok(MoveEntry {
+            chunk: self.chunk_id,
+            shift_s: self.shift_s,
+            hold: false,
+            rest_s: 0.0,
+            lead_s: 0.0,
+            extra_s: 0.0,
+            lift: None,
+            pm,
+        })
     }
 
     /// The item on the x/y command's clock (the rests before holds put in).
@@ -1127,7 +1329,9 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
         let mut cmds = std::mem::take(&mut self.cmd_buf);
         for s in &samples {
             if self.trace.is_some() {
-                let printing = !hold && s.pos[3] > self.last_e + 1e-9;
+                // Printing as the report's runs count it: filament going out, an
+                // unretraction at rest included (the nozzle's place then is the blob's).
+                let printing = s.pos[3] > self.last_e + 1e-9;
                 self.trace_refs
                     .push_back(([s.pos[0], s.pos[1]], printing, hold));
             }
@@ -1299,6 +1503,29 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
     fn emit_ready(&mut self) -> Result<(), ShapeError> {
         while let Some(front) = self.pending.front() {
             if !matches!(front.kind, LineKind::Motion { .. }) {
+                let text = matches!(front.kind, LineKind::Text { .. });
+                if text && !self.run.is_empty() && is_feed_only(&front.bytes) {
+                    // Left out (see below) without ending the run of segments.
+                    self.pending.pop_front();
+                    self.stats.feed_lines_dropped += 1;
+                    continue;
+                }
+                if text
+                    && !self.run.is_empty()
+                    && front.ending != LineEnding::None
+                    && is_note(&front.bytes)
+                {
+                    // A comment between motion lines (a slicer's `; LINE_WIDTH` before
+                    // every gap-fill line): the segments merge across it, as the byte
+                    // budget needs, and it is written between them.
+                    let p = self.pending.pop_front().unwrap();
+                    self.run_notes.push(emit::Note {
+                        after_points: self.run.len(),
+                        bytes: p.bytes,
+                        ending: p.ending,
+                    });
+                    continue;
+                }
                 self.flush_run()?;
             }
             let Some(front) = self.pending.front() else {
@@ -1433,6 +1660,12 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
             // shaped command stands (the controllers planned the hold).
             return self.emit_hold_move(line, &entries[0], has_f);
         }
+        // A travel's z change taken out of it: written before its x/y motion when it
+        // climbs, after it when it descends.
+        let lift = entries[0].lift.as_deref().filter(|_| entries.len() == 1);
+        if let Some((l, true)) = lift {
+            self.emit_lift(l, &line.frame_before)?;
+        }
         // Points of the shaped command over each move: every sample instant inside it and
         // its end; x/y from the command, z/e from the original move at the same time.
         let mut per_move: Vec<Vec<Point>> = Vec::with_capacity(entries.len());
@@ -1510,10 +1743,126 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
             self.run.extend(pts);
         }
         self.run_frame_after = line.frame_after;
-        if self.run.len() >= MAX_RUN_POINTS {
+        if let Some((l, false)) = lift {
+            self.emit_lift(l, &line.frame_after)?;
+        } else if self.run.len() >= MAX_RUN_POINTS {
             self.flush_run()?;
         }
         Ok(())
+    }
+
+    /// The z move taken out of a travel ([`LiftRule`]), a hold that stands for no original
+    /// time: the command's settling rest before it, the z move alone at the z limits from
+    /// rest (its own feedrate, as the firmware runs a z-only line), the command's lead
+    /// after it; every line mapped to the instant it was taken out at.
+    fn emit_lift(&mut self, m: &MoveEntry, frame: &CoordFrame) -> Result<(), ShapeError> {
+        self.flush_run()?;
+        let t_map = m.pm.t_start_s;
+        // On the x/y clock: the rest [x0, x1), the z move [x1, x2), the lead [x2, x3].
+        let x0 = t_map + m.shift_s;
+        let x1 = x0 + m.rest_s;
+        let x2 = x1 + m.extra_s;
+        let x3 = x2 + m.lead_s;
+        let held = self.command(m.chunk, x1).unwrap_or(self.rest_xy);
+        let (pre, pre_end) = self.rest_before(m, x0, x1, held);
+        // Where x/y stand for the z move: where the rest ends, or (no rest: the command
+        // is already within REST_QUIET_MM of it) where the head is.
+        let at = if pre.is_empty() {
+            let p = self.writer.position();
+            [p[0], p[1]]
+        } else {
+            held
+        };
+        let mut pts = pre;
+        let unit = if frame.inches { 25.4 } else { 1.0 };
+        let z_end = pre_end + m.extra_s;
+        pts.push(Point {
+            t_s: z_end,
+            pos: [at[0], at[1], m.pm.mv.end[2], m.pm.mv.end[3]],
+            feed: Some(m.pm.mv.max_velocity_mm_s * 60.0 / unit / frame.feed_multiplier.max(1e-9)),
+        });
+        let post = self.lead_after(m, x2, x3, held, z_end);
+        let rest_s = (pre_end - x0) + post.last().map_or(0.0, |p| p.t_s - z_end);
+        pts.extend(post);
+        self.stats.hold_rest_s += rest_s;
+        self.write_unmapped(x0, &pts, frame, t_map)
+    }
+
+    /// The command's settling rest before a hold on the x/y clock [x0, x1): the samples up
+    /// to the last one away from where the command stands (`held`), then one sample on to
+    /// it; points timed from `x0`, with the time the rest ends.
+    fn rest_before(&self, m: &MoveEntry, x0: f64, x1: f64, held: [f64; 2]) -> (Vec<Point>, f64) {
+        let ze0 = [m.pm.mv.start[2], m.pm.mv.start[3]];
+        let taus = self.sample_times(x0, x1);
+        let us: Vec<[f64; 2]> = taus
+            .iter()
+            .map(|&t| self.command(m.chunk, t).unwrap_or(held))
+            .collect();
+        let mut pre: Vec<Point> = Vec::new();
+        let far = |u: &[f64; 2]| (u[0] - held[0]).abs().max((u[1] - held[1]).abs()) > REST_QUIET_MM;
+        let mut end = x0;
+        if let Some(last_far) = us.iter().rposition(far) {
+            for i in 0..=last_far {
+                pre.push(Point {
+                    t_s: taus[i],
+                    pos: [us[i][0], us[i][1], ze0[0], ze0[1]],
+                    feed: None,
+                });
+            }
+            end = taus[last_far] + self.ts;
+            pre.push(Point {
+                t_s: end,
+                pos: [held[0], held[1], ze0[0], ze0[1]],
+                feed: None,
+            });
+        }
+        (pre, end)
+    }
+
+    /// The command's lead after a hold on the x/y clock (x2, x3]: from one sample before
+    /// the command leaves where it stood, points timed from `t_from` on.
+    fn lead_after(
+        &self,
+        m: &MoveEntry,
+        x2: f64,
+        x3: f64,
+        held: [f64; 2],
+        t_from: f64,
+    ) -> Vec<Point> {
+        let ze1 = [m.pm.mv.end[2], m.pm.mv.end[3]];
+        let taus = self.sample_times(x2, x3 + 0.5 * self.ts);
+        let us: Vec<[f64; 2]> = taus
+            .iter()
+            .map(|&t| self.command(m.chunk, t).unwrap_or(held))
+            .collect();
+        let far = |u: &[f64; 2]| (u[0] - held[0]).abs().max((u[1] - held[1]).abs()) > REST_QUIET_MM;
+        let mut post: Vec<Point> = Vec::new();
+        if let Some(first_far) = us.iter().position(far) {
+            let from = if first_far == 0 {
+                x2
+            } else {
+                taus[first_far - 1]
+            };
+            for i in first_far..us.len() {
+                post.push(Point {
+                    t_s: t_from + (taus[i] - from),
+                    pos: [us[i][0], us[i][1], ze1[0], ze1[1]],
+                    feed: None,
+                });
+            }
+        }
+        post
+    }
+
+    /// The sample instants strictly inside (a, b), a tenth of Ts clear of b.
+    fn sample_times(&self, a: f64, b: f64) -> Vec<f64> {
+        let mut v = Vec::new();
+        let mut k = (a / self.ts).floor() as i64 + 1;
+        while (k as f64) * self.ts < b - 0.1 * self.ts {
+            v.push(k as f64 * self.ts);
+            k += 1;
+        }
+        v
     }
 
     /// Writes the pending run of motion points as merged segments.
@@ -1525,23 +1874,26 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
         let run = std::mem::take(&mut self.run);
         let mut spans = std::mem::take(&mut self.spans);
         spans.clear();
-        let first_out = self.writer.lines_out;
         let frame = self.run_frame;
-        self.writer.write_points(
+        let notes = std::mem::take(&mut self.run_notes);
+        if let Some(n) = notes.last() {
+            self.last_ending = Some(n.ending);
+        }
+        self.writer.write_points_with_notes(
             self.out,
             self.run_t0,
             &run,
+            &notes,
             &frame,
             &mut spans,
             &mut self.shaped_clock_s,
         )?;
-        // One record per written line, in order.
-        debug_assert_eq!(spans.len() as u64, self.writer.lines_out - first_out);
-        for (i, (a, b)) in spans.iter().enumerate() {
+        // One record per written motion line, in order.
+        for &(line_out, a, b) in &spans {
             TimeMapRecord {
-                line_out: first_out + i as u64 + 1,
-                t_a_s: *a,
-                t_b_s: *b,
+                line_out,
+                t_a_s: a,
+                t_b_s: b,
             }
             .write(self.map)?;
         }
@@ -1572,61 +1924,13 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
         let x2 = x1 + (t1 - t0);
         let x3 = x2 + m.lead_s;
         let held = self.command(m.chunk, x1).unwrap_or(self.rest_xy);
-        let samples = |a: f64, b: f64| {
-            let mut v = Vec::new();
-            let mut k = (a / self.ts).floor() as i64 + 1;
-            while (k as f64) * self.ts < b - 0.1 * self.ts {
-                v.push(k as f64 * self.ts);
-                k += 1;
-            }
-            v
-        };
-        let far = |u: &[f64; 2]| (u[0] - held[0]).abs().max((u[1] - held[1]).abs()) > REST_QUIET_MM;
-        // Before: the samples up to the last one away from where the command stands, then
-        // one sample on to it.
-        let ze0 = [m.pm.mv.start[2], m.pm.mv.start[3]];
-        let taus = samples(x0, x1);
-        let us: Vec<[f64; 2]> = taus
-            .iter()
-            .map(|&t| self.command(m.chunk, t).unwrap_or(held))
-            .collect();
-        let mut pre: Vec<Point> = Vec::new();
-        if let Some(last_far) = us.iter().rposition(far) {
-            for i in 0..=last_far {
-                pre.push(Point {
-                    t_s: t0 + (taus[i] - x0),
-                    pos: [us[i][0], us[i][1], ze0[0], ze0[1]],
-                    feed: None,
-                });
-            }
-            pre.push(Point {
-                t_s: t0 + (taus[last_far] + self.ts - x0),
-                pos: [held[0], held[1], ze0[0], ze0[1]],
-                feed: None,
-            });
+        // Before: the rest, timed on the original clock from the hold's start; after: the
+        // lead, from its end.
+        let (mut pre, _) = self.rest_before(m, x0, x1, held);
+        for p in &mut pre {
+            p.t_s = t0 + (p.t_s - x0);
         }
-        // After: from one sample before the command leaves where it stood.
-        let ze1 = [m.pm.mv.end[2], m.pm.mv.end[3]];
-        let taus = samples(x2, x3 + 0.5 * self.ts);
-        let us: Vec<[f64; 2]> = taus
-            .iter()
-            .map(|&t| self.command(m.chunk, t).unwrap_or(held))
-            .collect();
-        let mut post: Vec<Point> = Vec::new();
-        if let Some(first_far) = us.iter().position(far) {
-            let from = if first_far == 0 {
-                x2
-            } else {
-                taus[first_far - 1]
-            };
-            for i in first_far..us.len() {
-                post.push(Point {
-                    t_s: t1 + (taus[i] - from),
-                    pos: [us[i][0], us[i][1], ze1[0], ze1[1]],
-                    feed: None,
-                });
-            }
-        }
+        let post = self.lead_after(m, x2, x3, held, t1);
         self.stats.hold_rest_s +=
             pre.last().map_or(0.0, |p| p.t_s - t0) + post.last().map_or(0.0, |p| p.t_s - t1);
         self.write_rest(&pre, t0, &line.frame_before)?;
@@ -1643,6 +1947,18 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
         t_map_s: f64,
         frame: &CoordFrame,
     ) -> Result<(), ShapeError> {
+        self.write_unmapped(t_map_s, pts, frame, t_map_s)
+    }
+
+    /// Segments through `pts` (timed from `t_from_s`) that stand for no original time:
+    /// every line written is mapped to the original instant `t_map_s`.
+    fn write_unmapped(
+        &mut self,
+        t_from_s: f64,
+        pts: &[Point],
+        frame: &CoordFrame,
+        t_map_s: f64,
+    ) -> Result<(), ShapeError> {
         if pts.is_empty() {
             return Ok(());
         }
@@ -1652,7 +1968,7 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
         let first_out = self.writer.lines_out;
         self.writer.write_points(
             self.out,
-            t_map_s,
+            t_from_s,
             pts,
             frame,
             &mut spans,
