@@ -40,9 +40,10 @@
 use super::fbs::FbfConfig;
 use crate::profile::{AxisModel, Profile};
 
-/// Bytes of a typical shaped segment line (`G1 X123.456 Y78.901 E.01234 F4567.8` and its
-/// newline), for the byte budget's knot spacing.
-pub const SEGMENT_BYTES: f64 = 32.0;
+/// Bytes of a typical shaped segment line (`G1 X146.5436 Y150.3779 E.00514 F1283` and its
+/// newline: 36.6 on average over the BambuStudio K1 file's shaped output), for the byte
+/// budget's knot spacing.
+pub const SEGMENT_BYTES: f64 = 36.0;
 /// Shortest knot spacing (samples).
 pub const MIN_KNOT_SAMPLES: usize = 2;
 /// Longest knot spacing (samples).
@@ -55,13 +56,14 @@ pub const FBS_BATCH_S: f64 = 0.1;
 pub const HYBRID_BATCH_S: f64 = 0.02;
 
 /// The shared knot spacing of a printer (samples): the geometric mean of the axes' quarter
-/// mode periods, but no shorter than the byte budget's spacing.
+/// mode periods, but no shorter than the byte budget's spacing (rounded up: the knots alone
+/// never overdraw it).
 pub fn knot_spacing(profile: &Profile) -> usize {
     let ts = profile.sample_time_s;
     let quarter = |m: &AxisModel| 0.25 / m.natural_frequency_hz() / ts;
     let mode = (quarter(&profile.axes.x.model) * quarter(&profile.axes.y.model)).sqrt();
     let budget = SEGMENT_BYTES / profile.firmware.max_bytes_per_s / ts;
-    let k = mode.max(budget).round();
+    let k = mode.round().max(budget.ceil());
     if k.is_finite() {
         (k as usize).clamp(MIN_KNOT_SAMPLES, MAX_KNOT_SAMPLES)
     } else {
@@ -101,15 +103,15 @@ mod tests {
     fn fast_axes_get_the_budgets_spacing() {
         let mut p = Profile::default_profile();
         // Both axes at 100 Hz: a quarter period is 2.5 ms, but the byte budget allows a
-        // segment only every 5.2 ms on average.
+        // segment only every 5.9 ms on average.
         for a in [&mut p.axes.x, &mut p.axes.y] {
             a.model.stiffness_kg_s2 =
                 a.model.mass_kg * (2.0 * std::f64::consts::PI * 100.0).powi(2);
         }
         let [x, y] = printer_configs(&p, HYBRID_BATCH_S);
-        assert_eq!((x.knot_spacing, y.knot_spacing), (5, 5));
-        assert_eq!(x.batch % 5, 0);
-        assert_eq!(x.window % 5, 0);
+        assert_eq!((x.knot_spacing, y.knot_spacing), (6, 6));
+        assert_eq!(x.batch % 6, 0);
+        assert_eq!(x.window % 6, 0);
         assert!(x.window as f64 * p.sample_time_s >= WINDOW_S);
         // A larger budget lets them have their quarter period.
         p.firmware.max_bytes_per_s = 20_000.0;
@@ -118,7 +120,7 @@ mod tests {
 
     #[test]
     fn the_knots_sit_between_the_axes_quarter_periods() {
-        // The K1 Max profile: 58 and 42 Hz (4.3 and 6.0 ms): 5 ms, at the budget's 5.2.
+        // The K1 Max profile: 58 and 42 Hz (4.3 and 6.0 ms): 5 ms (its budget allows 4.4).
         let k1 = Profile::from_file(std::path::Path::new(concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/machine-profiles/creality-k1-max.json"

@@ -379,8 +379,12 @@ pub struct ShapedLimits {
 impl FirmwareSettings {
     /// The limits to set for shaped motion: the profile's `firmware` values, or by default
     /// 1.5× the fastest x/y velocity limit, [`SHAPED_ACCELERATION_FACTOR`]× the largest x/y
-    /// acceleration limit and 2× the planner's square-corner velocity (5 mm/s when it has
-    /// none).
+    /// acceleration limit, and as corner velocity the larger of 2× the planner's
+    /// square-corner velocity (5 mm/s when it has none) and the velocity step between two
+    /// segments of the shaped command: the largest x/y acceleration over a quarter period
+    /// of the slower axis' mode (the knots' spacing, docs/CONTROL.md). Below that the
+    /// firmware slows the segments where the command turns (Klipper's junction deviation,
+    /// Marlin's jerk): 20000 mm/s² over 6 ms on the K1 Max is 119 mm/s.
     pub fn shaped_limits(&self, axes: &Axes, planner: &PlannerSettings) -> ShapedLimits {
         let v = axes.x.limits.velocity_mm_s.max(axes.y.limits.velocity_mm_s);
         let a = axes
@@ -388,6 +392,16 @@ impl FirmwareSettings {
             .limits
             .acceleration_mm_s2
             .max(axes.y.limits.acceleration_mm_s2);
+        let f_slow = axes
+            .x
+            .model
+            .natural_frequency_hz()
+            .min(axes.y.model.natural_frequency_hz());
+        let step = if f_slow.is_finite() && f_slow > 0.0 {
+            a * 0.25 / f_slow
+        } else {
+            0.0
+        };
         ShapedLimits {
             velocity_mm_s: self.max_velocity_mm_s.unwrap_or(1.5 * v),
             acceleration_mm_s2: self
@@ -395,7 +409,7 @@ impl FirmwareSettings {
                 .unwrap_or(SHAPED_ACCELERATION_FACTOR * a),
             corner_velocity_mm_s: self
                 .corner_velocity_mm_s
-                .unwrap_or(2.0 * planner.square_corner_velocity_mm_s.unwrap_or(5.0)),
+                .unwrap_or((2.0 * planner.square_corner_velocity_mm_s.unwrap_or(5.0)).max(step)),
         }
     }
 }
