@@ -47,6 +47,21 @@ fn shape(input: &Path, profile: &Path, extra: &[&str]) -> (String, String) {
     (std::fs::read_to_string(&out).unwrap(), stderr)
 }
 
+/// `verify` of the shaped `text` (written to a file) on `profile`, against `original`.
+fn verify(text: &str, profile: &Path, original: &Path) -> assert_cmd::assert::Assert {
+    let dir = tempfile::tempdir().unwrap();
+    let shaped = dir.path().join("s.gcode");
+    std::fs::write(&shaped, text).unwrap();
+    bin()
+        .arg("verify")
+        .arg(&shaped)
+        .arg("--profile")
+        .arg(profile)
+        .arg("--original")
+        .arg(original)
+        .assert()
+}
+
 #[test]
 fn klipper_input_shaper_is_switched_off_for_the_shaped_motion_and_restored_at_the_end() {
     let dir = tempfile::tempdir().unwrap();
@@ -227,20 +242,14 @@ fn a_climbing_segment_never_asks_z_to_go_faster_than_the_firmware_allows() {
         &root().join("machine-profiles/creality-k1-max.json"),
         &["-q", "--controller", "fbs"],
     );
-    let dir = tempfile::tempdir().unwrap();
-    let shaped = dir.path().join("s.gcode");
-    std::fs::write(&shaped, &text).unwrap();
-    bin()
-        .arg("verify")
-        .arg(&shaped)
-        .arg("--profile")
-        .arg(root().join("machine-profiles/creality-k1-max.json"))
-        .arg("--original")
-        .arg(&f)
-        .assert()
-        .success()
-        .stdout(predicate::str::contains("axis_feedrate").not())
-        .stderr(predicate::str::contains("axis_feedrate").not());
+    verify(
+        &text,
+        &root().join("machine-profiles/creality-k1-max.json"),
+        &f,
+    )
+    .success()
+    .stdout(predicate::str::contains("axis_feedrate").not())
+    .stderr(predicate::str::contains("axis_feedrate").not());
 }
 
 /// Machine-coordinate moves of a shaped file's `G1` lines (absolute X/Y/Z, M83 E).
@@ -340,17 +349,7 @@ fn a_travel_that_changes_layer_lifts_first_and_lowers_last() {
     // At the z limit (20 mm/s), as the firmware runs a z-only move.
     assert!(lines[climb].ends_with(" F1200"), "{}", lines[climb]);
     // The firmware accepts every line.
-    let shaped = dir.path().join("s.gcode");
-    std::fs::write(&shaped, &text).unwrap();
-    bin()
-        .arg("verify")
-        .arg(&shaped)
-        .arg("--profile")
-        .arg(&k1)
-        .arg("--original")
-        .arg(&f)
-        .assert()
-        .success();
+    verify(&text, &k1, &f).success();
 }
 
 #[test]

@@ -664,22 +664,25 @@ struct MoveEntry {
     /// For a hold that stands for no original time (a travel's z change taken out of it):
     /// its duration on the x/y clock (s); on the original clock it is an instant.
     extra_s: f64,
-    /// A travel's z change taken out of it ([`LiftRule`]): the z-only hold, and whether it
-    /// comes before the x/y motion (climbing) or after it (descending).
-    lift: Option<Box<(MoveEntry, bool)>>,
+    /// A travel's z change taken out of it ([`LiftRule`]).
+    lift: Option<Box<Lift>>,
+}
+
+/// The z-only hold taken out of a travel, and whether it comes before the x/y motion
+/// (climbing) or after it (descending).
+struct Lift {
+    hold: MoveEntry,
+    before: bool,
 }
 
 impl MoveEntry {
     /// The time on the x/y command's clock at which this move is complete (with the z move
     /// taken out of it, when that comes after).
     fn xy_end_s(&self) -> f64 {
-        let own = if self.extra_s > 0.0 {
-            self.pm.t_start_s + self.shift_s + self.rest_s + self.extra_s + self.lead_s
-        } else {
-            self.pm.t_start_s + self.pm.curve.duration_s + self.shift_s + self.rest_s + self.lead_s
-        };
+        let own =
+            self.pm.t_start_s + self.pm.curve.duration_s + self.shift_s + self.rest_s + self.lead_s;
         match &self.lift {
-            Some(l) if !l.1 => own.max(l.0.xy_end_s()),
+            Some(l) if !l.before => own.max(l.hold.xy_end_s()),
             _ => own,
         }
     }
@@ -1132,7 +1135,7 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
                 PlanItem::Move(pm) if self.lift_rule.splits(&pm.mv) => {
                     self.plan_lifted_travel(pm)?;
                 }
-                PlanItem::Move(pm) => self.plan_move(pm.clone(), None)?,
+                PlanItem::Move(pm) => self.plan_move(pm.clone())?,
                 PlanItem::Dwell { t_s, .. } => {
                     self.end_chunk(*t_s + self.shift_s);
                     self.sample(&xy_item)?;
@@ -1211,45 +1214,36 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
         self.lift_clock_s = t_at;
         if d > self.lift_tokens_s {
             self.stats.lifts_not_split += 1;
-            return self.plan_move(pm.clone(), None);
+            return self.plan_move(pm.clone());
         }
         self.lift_tokens_s -= d;
         self.stats.lifts += 1;
         self.stats.lift_time_s += d;
         let mut xy = pm.clone();
-        if climbs {
+        let (entry, hold) = if climbs {
             xy.mv.start[2] = pm.mv.end[2];
-            let l = self.plan_hold(lift, d)?;
-            self.plan_move(xy, Some(l))
+            let hold = self.plan_hold(lift, d)?;
+            (self.move_entry(xy)?, hold)
         } else {
+            // The x/y part first, then the lift.
             xy.mv.end[2] = pm.mv.start[2];
-            // The x/y part first (its entry waits for the lift's), then the lift.
-            self.plan_move_then(xy, |e| e.plan_hold(lift, d))
-        }
-    }
-
-    /// A move with x/y motion (with the z move taken out of it before, `lift`).
-    fn plan_move(&mut self, pm: PlannedMove, lift: Option<MoveEntry>) -> Result<(), ShapeError> {
-        let entry = self.move_entry(pm)?;
+            let entry = self.move_entry(xy)?;
+            (entry, self.plan_hold(lift, d)?)
+        };
         self.moves.push_back(MoveEntry {
-            lift: lift.map(|l| Box::new((l, true))),
+            lift: Some(Box::new(Lift {
+                hold,
+                before: climbs,
+            })),
             ..entry
         });
         Ok(())
     }
 
-    /// A move with x/y motion followed by the z move taken out of it.
-    fn plan_move_then(
-        &mut self,
-        pm: PlannedMove,
-        after: impl FnOnce(&mut Self) -> Result<MoveEntry, ShapeError>,
-    ) -> Result<(), ShapeError> {
+    /// A move with x/y motion.
+    fn plan_move(&mut self, pm: PlannedMove) -> Result<(), ShapeError> {
         let entry = self.move_entry(pm)?;
-        let l = after(self)?;
-        self.moves.push_back(MoveEntry {
-            lift: Some(Box::new((l, false))),
-            ..entry
-        });
+        self.moves.push_back(entry);
         Ok(())
     }
 
@@ -1663,8 +1657,8 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
         // A travel's z change taken out of it: written before its x/y motion when it
         // climbs, after it when it descends.
         let lift = entries[0].lift.as_deref().filter(|_| entries.len() == 1);
-        if let Some((l, true)) = lift {
-            self.emit_lift(l, &line.frame_before)?;
+        if let Some(l) = lift.filter(|l| l.before) {
+            self.emit_lift(&l.hold, &line.frame_before)?;
         }
         // Points of the shaped command over each move: every sample instant inside it and
         // its end; x/y from the command, z/e from the original move at the same time.
@@ -1743,8 +1737,8 @@ impl<W: Write, M: Write> Engine<'_, W, M> {
             self.run.extend(pts);
         }
         self.run_frame_after = line.frame_after;
-        if let Some((l, false)) = lift {
-            self.emit_lift(l, &line.frame_after)?;
+        if let Some(l) = lift.filter(|l| !l.before) {
+            self.emit_lift(&l.hold, &line.frame_after)?;
         } else if self.run.len() >= MAX_RUN_POINTS {
             self.flush_run()?;
         }
