@@ -673,10 +673,19 @@ pub const SANITY_FACTOR: f64 = 2.0;
 pub const SANITY_MARGIN_MM: f64 = 0.05;
 /// Largest relative difference between the learnt model's and the physics model's
 /// response to a basis function that the hybrid solve accepts, over the window (the
-/// shape: a printer whose mode sits a few percent off G_pb's rings out of phase with it,
-/// 0.3–0.6 here for 5 %), and in its sum (the static gain: a command moves the axis by
-/// as much as G_pb says once it has settled).
+/// shape), and in its sum (the static gain: a command moves the axis by as much as G_pb
+/// says once it has settled, [`STATIC_GAIN_TOLERANCE`]).
 pub const GAIN_TOLERANCE: f64 = 0.7;
+/// The shape tolerance for a learnt model that agrees with G_pb's static gain within
+/// [`STATIC_GAIN_AGREES`]: a printer whose mode sits a few percent off G_pb's rings out of
+/// phase with it over the window, by 0.3–0.6 of the response at 5 % on the paper printer
+/// and 0.6–0.75 on the K1 Max (more periods in a window), up to the response's own size.
+/// A model that also disagrees on the static gain is held to [`GAIN_TOLERANCE`] (on the
+/// paper printer at 5 % low, one accepted at 0.71 shape and 15 % static gain made the
+/// command leave the path).
+pub const MODE_SHIFT_TOLERANCE: f64 = 1.0;
+/// See [`MODE_SHIFT_TOLERANCE`].
+pub const STATIC_GAIN_AGREES: f64 = 0.1;
 /// See [`GAIN_TOLERANCE`].
 pub const STATIC_GAIN_TOLERANCE: f64 = 0.3;
 
@@ -1242,7 +1251,8 @@ impl HybridFbf {
     /// Eq. 26: the current coefficients minimising ‖y_d − ŷ_h‖ over the window.
     ///
     /// `None` when the learnt model's response to the command differs from the physics
-    /// model's by more than [`GAIN_TOLERANCE`] (relative, over the window): a data-driven
+    /// model's by more than [`GAIN_TOLERANCE`] or [`MODE_SHIFT_TOLERANCE`] (relative, over
+    /// the window): a data-driven
     /// model that claims the command has lost (or multiplied) its effect — or whose error
     /// recursion has become unstable — would turn the solve into an explosion. The caller
     /// then uses standard FBF for the batch.
@@ -1304,8 +1314,14 @@ impl HybridFbf {
                 sum_0 += b;
             }
             // (Both false for NaN too.)
-            basis.within = diff <= GAIN_TOLERANCE * GAIN_TOLERANCE * norm
-                && (sum_h - sum_0).abs() <= STATIC_GAIN_TOLERANCE * sum_0.abs();
+            let static_diff = (sum_h - sum_0).abs();
+            let shape_tolerance = if static_diff <= STATIC_GAIN_AGREES * sum_0.abs() {
+                MODE_SHIFT_TOLERANCE
+            } else {
+                GAIN_TOLERANCE
+            };
+            basis.within = diff <= shape_tolerance * shape_tolerance * norm
+                && static_diff <= STATIC_GAIN_TOLERANCE * sum_0.abs();
             shifted_normal_matrix(&basis.h, kappa, m, &mut basis.factor);
             basis.inv.clear();
             basis.inv.resize(m, 0.0);
@@ -1751,55 +1767,64 @@ mod tests {
 
     #[test]
     fn the_data_driven_model_learns_a_mode_the_physics_model_has_5_percent_off() {
-        // The K1 Max's x axis (0.6 kg, 58 Hz, 5 %) as the controllers know it; the printer
-        // rings 5 % lower or higher. The learnt model corrects it: the hybrid controller
-        // tracks far better than standard FBF on the same, printer-derived, B-splines.
-        let model = crate::profile::AxisModel {
-            mass_kg: 0.6,
-            damping_kg_s: 21.87,
-            stiffness_kg_s2: 79683.0,
-        };
+        // The K1 Max's axes (x 0.6 kg at 58 Hz, y 1.1 kg at 42 Hz) as the controllers know
+        // them, with the main job's B-splines for that profile; the printer rings 5 % lower
+        // or higher. The learnt model corrects it: the hybrid controller tracks far better
+        // than standard FBF on the same B-splines. (On y at 5 % low the learnt response
+        // differs from G_pb's by 0.6–0.75 over the window: the gain check refused it at 0.7
+        // before MODE_SHIFT_TOLERANCE: 122 of 743 batches standard, 7.9 µm.)
+        let k1 = crate::profile::Profile::from_file(std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/machine-profiles/creality-k1-max.json"
+        )))
+        .unwrap();
+        let [cfg, _] = crate::control::settings::printer_configs(
+            &k1,
+            crate::control::settings::HYBRID_BATCH_S,
+        );
         let r = trapezoid_moves(60);
-        let cfg = FbfConfig {
-            degree: 1,
-            knot_spacing: 5,
-            window: 200,
-            batch: 20,
-        };
-        for scale in [0.95, 1.05] {
-            let plant = crate::profile::MotionAxis {
-                model: crate::profile::AxisModel {
-                    damping_kg_s: model.damping_kg_s * scale,
-                    stiffness_kg_s2: model.stiffness_kg_s2 * scale * scale,
-                    ..model
-                },
-                limits: crate::profile::Profile::default_profile().axes.x.limits,
-                effects: Vec::new(),
-            };
-            let run = |c| {
-                let run = crate::control::track::run_axis(
-                    &r,
-                    &model,
-                    &plant,
-                    1e-3,
-                    c,
-                    crate::model::SimOptions::default(),
-                )
-                .unwrap();
-                crate::control::track::error_um(&r, &run.output).0
-            };
-            let fbs = run(crate::control::track::Controller::Fbs(FbfConfig {
-                batch: 100,
-                ..cfg
-            }));
-            let hybrid = run(crate::control::track::Controller::Hybrid(
-                cfg,
-                HybridConfig::improved(),
-            ));
-            assert!(
-                hybrid < 0.5 * fbs,
-                "mode ×{scale}: hybrid {hybrid:.2} µm, fbs {fbs:.2} µm"
-            );
+        for axis in [&k1.axes.x, &k1.axes.y] {
+            let model = axis.model;
+            for scale in [0.95, 1.05] {
+                let plant = crate::profile::MotionAxis {
+                    model: crate::profile::AxisModel {
+                        damping_kg_s: model.damping_kg_s * scale,
+                        stiffness_kg_s2: model.stiffness_kg_s2 * scale * scale,
+                        ..model
+                    },
+                    limits: axis.limits,
+                    effects: Vec::new(),
+                };
+                let run = |c| {
+                    crate::control::track::run_axis(
+                        &r,
+                        &model,
+                        &plant,
+                        k1.sample_time_s,
+                        c,
+                        crate::model::SimOptions::default(),
+                    )
+                    .unwrap()
+                };
+                let fbs = run(crate::control::track::Controller::Fbs(FbfConfig {
+                    batch: 100,
+                    ..cfg
+                }))
+                .error_um(&r)
+                .0;
+                let hybrid = run(crate::control::track::Controller::Hybrid(
+                    cfg,
+                    HybridConfig::improved(),
+                ));
+                let standard = hybrid.batches.iter().filter(|b| !b.hybrid).count();
+                let hybrid = hybrid.error_um(&r).0;
+                // The first batches are standard by design (the trust gate's warm-up).
+                assert!(
+                    hybrid < 0.5 * fbs && standard <= 50,
+                    "{:.0} Hz ×{scale}: hybrid {hybrid:.2} µm ({standard} standard batches), fbs {fbs:.2} µm",
+                    model.natural_frequency_hz()
+                );
+            }
         }
     }
 
