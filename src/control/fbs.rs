@@ -41,7 +41,8 @@ use std::sync::Arc;
 
 use nalgebra::{DMatrix, DVector};
 
-use crate::model::{AxisFilter, DiscreteAxis, FohState};
+use super::chain::{ModelFilter, SampleShaper};
+use crate::model::{DiscreteAxis, FohState};
 use crate::num::{LeastSquares, UniformBSpline};
 use crate::profile::AxisModel;
 
@@ -91,22 +92,35 @@ impl FbfConfig {
 #[derive(Debug, Clone)]
 struct ModelBasis {
     axis: DiscreteAxis,
+    /// The firmware's shaper ahead of G_pb, when it is left on ([`super::chain`]).
+    shaper: Option<SampleShaper>,
     /// Zero-state filtered current basis of a window j ≥ 1: column m starts at m·κ.
     psi_tilde: DMatrix<f64>,
     /// First window: the functions starting at −d·κ, …, N_w − κ, filtered from rest in
     /// equilibrium with each function's value at t = 0 (N_w × (N_w/κ + d)).
     psi_tilde_first: DMatrix<f64>,
     /// Window response (N_w × 3) to the model state at the window start with no input:
-    /// columns for y = 1, ẏ = 1, and the last command sample = 1.
+    /// columns for y = 1, ẏ = 1, and the last command sample = 1 (of G_pb's input).
     state_response: DMatrix<f64>,
     /// Zero-state filtered past functions that straddle a window start (N_w × d): column
     /// m − 1 is the function starting m·κ before the window.
     straddle_filtered: DMatrix<f64>,
+    /// With a shaper: the window response (N_w × (L − 1)) to the commands still in its
+    /// history, column j − 1 for u(−j) = 1 (what the shaper still makes of them inside
+    /// the window; G_pb's state holds what it made of them before).
+    history_response: DMatrix<f64>,
 }
 
 impl ModelBasis {
-    fn new(model: &AxisModel, ts_s: f64, config: &FbfConfig, spline: &UniformBSpline) -> Self {
+    fn new(
+        model: &AxisModel,
+        shaper: Option<SampleShaper>,
+        ts_s: f64,
+        config: &FbfConfig,
+        spline: &UniformBSpline,
+    ) -> Self {
         let axis = DiscreteAxis::from_model(model, ts_s);
+        let chain = |state: FohState, history: f64| ModelFilter::new(&axis, shaper, state, history);
         let kappa = config.knot_spacing as i64;
         let nw = config.window;
         let n_c = nw / config.knot_spacing;
@@ -114,7 +128,7 @@ impl ModelBasis {
         let mut psi_tilde = DMatrix::zeros(nw, n_c);
         for m in 0..n_c {
             let start = m as i64 * kappa;
-            let mut f = axis.filter(FohState::at_rest(0.0));
+            let mut f = chain(FohState::at_rest(0.0), 0.0);
             for k in 0..nw {
                 psi_tilde[(k, m)] = f.push(spline.value(start, k as i64));
             }
@@ -125,14 +139,15 @@ impl ModelBasis {
         let mut psi_tilde_first = DMatrix::zeros(nw, n_first);
         for c in 0..n_first {
             let start = (c as i64 - d) * kappa;
-            let mut f = axis.filter_at_rest(spline.value(start, 0));
+            let v0 = spline.value(start, 0);
+            let mut f = chain(FohState::at_rest(v0), v0);
             for k in 0..nw {
                 psi_tilde_first[(k, c)] = f.push(spline.value(start, k as i64));
             }
         }
         // Exact decomposition of the past's effect on a window (by linearity of the FOH
         // recursion in its state and inputs): free response of the state + zero-state
-        // response of the straddling functions.
+        // response of the straddling functions (+ of the shaper's history).
         let unit_states = [
             FohState {
                 y_mm: 1.0,
@@ -152,7 +167,7 @@ impl ModelBasis {
         ];
         let mut state_response = DMatrix::zeros(nw, 3);
         for (c, st) in unit_states.iter().enumerate() {
-            let mut f = axis.filter(*st);
+            let mut f = chain(*st, 0.0);
             for k in 0..nw {
                 state_response[(k, c)] = f.push(0.0);
             }
@@ -160,18 +175,38 @@ impl ModelBasis {
         let mut straddle_filtered = DMatrix::zeros(nw, config.degree);
         for m in 1..=config.degree {
             let start = -(m as i64) * kappa;
-            let mut f = axis.filter(FohState::at_rest(0.0));
+            let mut f = chain(FohState::at_rest(0.0), 0.0);
             for k in 0..nw {
                 straddle_filtered[(k, m - 1)] = f.push(spline.value(start, k as i64));
             }
         }
+        let n_hist = shaper.map_or(0, |s| s.taps().len() - 1);
+        let mut history_response = DMatrix::zeros(nw, n_hist);
+        if let Some(s) = shaper {
+            let taps = s.taps();
+            for j in 1..=n_hist {
+                // u(−j) = 1 reaches s(k) through tap k + j.
+                let mut f = axis.filter(FohState::at_rest(0.0));
+                for k in 0..nw {
+                    let s_k = taps.get(k + j).copied().unwrap_or(0.0);
+                    history_response[(k, j - 1)] = f.push(s_k);
+                }
+            }
+        }
         ModelBasis {
             axis,
+            shaper,
             psi_tilde,
             psi_tilde_first,
             state_response,
             straddle_filtered,
+            history_response,
         }
+    }
+
+    /// The chain at rest in equilibrium with the command `u0_mm`.
+    fn at_rest(&self, u0_mm: f64) -> ModelFilter {
+        ModelFilter::at_rest(&self.axis, self.shaper, u0_mm)
     }
 }
 
@@ -200,9 +235,30 @@ pub struct FbfBasis {
 impl FbfBasis {
     /// Precomputes the filtered basis for an axis model at sample time `ts_s`.
     pub fn new(model: &AxisModel, ts_s: f64, config: FbfConfig) -> FbfBasis {
+        FbfBasis::through(model, None, ts_s, config)
+    }
+
+    /// [`FbfBasis::new`] through the firmware's shaper left on ahead of the axis
+    /// ([`super::chain`]): the controller then tracks a reference delayed by the
+    /// shaper's lead ([`SampleShaper::lead_samples`]).
+    pub fn with_firmware_shaper(
+        model: &AxisModel,
+        shaper: SampleShaper,
+        ts_s: f64,
+        config: FbfConfig,
+    ) -> FbfBasis {
+        FbfBasis::through(model, Some(shaper), ts_s, config)
+    }
+
+    fn through(
+        model: &AxisModel,
+        shaper: Option<SampleShaper>,
+        ts_s: f64,
+        config: FbfConfig,
+    ) -> FbfBasis {
         config.validate();
         let spline = UniformBSpline::new(config.degree, config.knot_spacing);
-        let nominal = ModelBasis::new(model, ts_s, &config, &spline);
+        let nominal = ModelBasis::new(model, shaper, ts_s, &config, &spline);
         let ls = LeastSquares::new(&nominal.psi_tilde);
         let kappa = config.knot_spacing as i64;
         let (np, n_a) = (config.batch, config.batch / config.knot_spacing);
@@ -240,6 +296,16 @@ impl FbfBasis {
     /// The discretised axis model G_pb.
     pub fn axis(&self) -> &DiscreteAxis {
         &self.nominal.axis
+    }
+
+    /// The firmware's shaper the basis is filtered through, if any.
+    pub fn firmware_shaper(&self) -> Option<&SampleShaper> {
+        self.nominal.shaper.as_ref()
+    }
+
+    /// The model chain (shaper, G_pb) at rest in equilibrium with the command `u0_mm`.
+    pub fn model_at_rest(&self, u0_mm: f64) -> ModelFilter {
+        self.nominal.at_rest(u0_mm)
     }
 
     /// Zero-state filtered current basis of a window after the first (N_w × N_w/κ).
@@ -294,18 +360,19 @@ impl Coefficients {
 pub(crate) struct Horizon {
     pub(crate) basis: Arc<FbfBasis>,
     pub(crate) coeffs: Coefficients,
-    /// G_pb driven by the applied command (state after the last applied sample).
-    pub(crate) model: AxisFilter,
+    /// G_pb (behind the firmware's shaper, if any) driven by the applied command (state
+    /// after the last applied sample).
+    pub(crate) model: ModelFilter,
     /// The model before the last batch was applied, and whether that batch was the first
     /// window's (the model then started at rest at its first sample).
-    before_batch: Option<(AxisFilter, bool)>,
+    before_batch: Option<(ModelFilter, bool)>,
     /// Index of the current window (= batches applied so far).
     pub(crate) j: usize,
 }
 
 impl Horizon {
     pub(crate) fn new(basis: Arc<FbfBasis>) -> Horizon {
-        let model = basis.nominal.axis.filter_at_rest(0.0);
+        let model = basis.nominal.at_rest(0.0);
         Horizon {
             basis,
             coeffs: Coefficients::default(),
@@ -339,7 +406,7 @@ impl Horizon {
 
     /// [`Horizon::past_effect`] into `out`.
     pub(crate) fn past_effect_into(&self, out: &mut Vec<f64>) {
-        let st = self.model.state();
+        let st = self.model.plant_state();
         let o = &self.basis.nominal.state_response;
         let sf = &self.basis.nominal.straddle_filtered;
         let first = self.first_current();
@@ -360,6 +427,12 @@ impl Horizon {
                 self.coeffs.gamma[first - m],
                 sf.column(m - 1).as_slice(),
             );
+        }
+        let hr = &self.basis.nominal.history_response;
+        for j in 1..=hr.ncols() {
+            if let Some(u) = self.model.past_command(j - 1) {
+                axpy(out, u, hr.column(j - 1).as_slice());
+            }
         }
     }
 
@@ -393,7 +466,7 @@ impl Horizon {
     /// Drives the model with `applied` (from rest at its first sample in a first window).
     fn advance(&mut self, applied: &[f64], first: bool) {
         if first {
-            self.model = self.basis.nominal.axis.filter_at_rest(applied[0]);
+            self.model = self.basis.nominal.at_rest(applied[0]);
         }
         for &u in applied {
             self.model.push(u);

@@ -630,7 +630,7 @@ pub struct BatchStats {
 pub struct HybridFbf {
     h: Horizon,
     /// The physics model before the last batch, and whether it was a first window.
-    h_before: Option<(crate::model::AxisFilter, bool)>,
+    h_before: Option<(crate::control::chain::ModelFilter, bool)>,
     cfg: HybridConfig,
     ridge: RecursiveRidge,
     weights: Option<Weights>,
@@ -702,7 +702,7 @@ pub enum Measured<'a> {
 /// State of training from a recording.
 #[derive(Debug, Clone)]
 struct Pretrain {
-    filter: AxisFilter,
+    filter: crate::control::chain::ModelFilter,
     rf_filters: Option<[AxisFilter; REFERENCE_FEATURES]>,
     ref_before: Option<f64>,
     ypb_tail: Vec<f64>,
@@ -775,7 +775,7 @@ impl HybridFbf {
         let ts = axis.ts_s();
         let mut pre = self.pre.take().unwrap_or_else(|| {
             Box::new(Pretrain {
-                filter: axis.filter_at_rest(command[0]),
+                filter: self.h.basis.model_at_rest(command[0]),
                 rf_filters: None,
                 ref_before: None,
                 ypb_tail: Vec::new(),
@@ -1097,7 +1097,7 @@ impl HybridFbf {
         self.h_before = Some((before, first));
         self.h.apply_batch(out);
         let mut f = if first {
-            self.h.basis.axis().filter_at_rest(out[0])
+            self.h.basis.model_at_rest(out[0])
         } else {
             before
         };
@@ -1190,7 +1190,7 @@ impl HybridFbf {
         self.h.reapply(applied);
         let mut f = match self.h_before {
             Some((before, false)) => before,
-            _ => self.h.basis.axis().filter_at_rest(applied[0]),
+            _ => self.h.basis.model_at_rest(applied[0]),
         };
         self.pending_ypb = applied.iter().map(|&u| f.push(u)).collect();
     }

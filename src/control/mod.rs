@@ -1,6 +1,7 @@
 //! Per-axis feedforward controllers: the input shapers printers use today, standard
 //! limited-preview filtered B-splines (LPFBS), and the hybrid FBF of the paper.
 
+pub mod chain;
 pub mod fbs;
 pub mod hybrid;
 pub mod paper;
