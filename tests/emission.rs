@@ -95,8 +95,9 @@ fn klipper_input_shaper_is_switched_off_for_the_shaped_motion_and_restored_at_th
         *lines.last().unwrap(),
         "SET_INPUT_SHAPER SHAPER_TYPE_X=mzv SHAPER_FREQ_X=58 DAMPING_RATIO_X=0.1 SHAPER_TYPE_Y=ei SHAPER_FREQ_Y=42.5 DAMPING_RATIO_Y=0.1"
     );
-    // Kept on: nothing about the shaper is written, and the report's virtual printer
-    // shapes the shaped file with it, as the firmware will: the command shaped twice.
+    // Kept on: nothing about the shaper is written; the controllers design through it
+    // and the report's virtual printer shapes the shaped file with it, as the firmware
+    // will.
     let keep_report = dir.path().join("keep.json");
     let (text, _) = shape(
         &sample("benchy-layers.gcode"),
@@ -119,14 +120,25 @@ fn klipper_input_shaper_is_switched_off_for_the_shaped_motion_and_restored_at_th
     assert_eq!(off["segments"]["firmware_shaper"], "off");
     assert_eq!(keep["segments"]["firmware_shaper"], "kept");
     let rms = |r: &serde_json::Value| r["shaped"]["contour"]["rms_um"].as_f64().unwrap();
-    // The same peer both times; shaping twice is much worse than shaping once.
+    // The same peer both times (12.2 µm). Designed through the kept shaper the file beats
+    // it by far (4.3 µm; shaped for a firmware that shapes nothing, then shaped again by
+    // it, it was 16.7), if not by as much as with the shaper off (1.8).
     assert_eq!(off["firmware_shaper"], keep["firmware_shaper"]);
+    let peer = keep["firmware_shaper"]["run"]["contour"]["rms_um"]
+        .as_f64()
+        .unwrap();
     assert!(
-        rms(&keep) > 2.0 * rms(&off),
-        "{} vs {}",
+        rms(&keep) < 0.5 * peer && rms(&off) < rms(&keep),
+        "kept {} µm, off {} µm, the firmware's shaper alone {peer} µm",
         rms(&keep),
         rms(&off)
     );
+    // Every stage of the report runs the kept shaper: the command's own error is no
+    // larger than the printer's.
+    let command = keep["segments"]["error_by_cause"]["command"]["contour"]["rms_um"]
+        .as_f64()
+        .unwrap();
+    assert!(command <= rms(&keep), "command {command} µm");
 }
 
 #[test]

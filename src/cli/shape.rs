@@ -136,9 +136,9 @@ pub struct ShapeReport {
     /// The shaped file against that peer: contour error while printing.
     pub versus_firmware_shaper: VersusPeer,
     /// What the firmware's own shaper does to the shaped file in the simulation: `off`
-    /// (the file turns it off), `kept` (`--firmware-shaper keep`: the virtual printer
-    /// applies the profile's `firmware.input_shaper` to the shaped motion; the
-    /// controllers do not model it), `none` (kept, but the profile names no shaper) or
+    /// (the file turns it off), `kept` (`--firmware-shaper keep`: the controllers design
+    /// through the profile's `firmware.input_shaper` and the virtual printer applies it to
+    /// the shaped motion), `none` (kept, but the profile names no shaper) or
     /// `unknown` (the profile does not say; simulated without).
     pub shaped_file_firmware_shaper: String,
     /// Where the static offset the shaped command holds (`shaped.axes.*.static_offset`)
@@ -630,12 +630,13 @@ pub fn shape_file(
                 &job.model,
                 &job.plant,
                 sim,
+                kept.as_ref(),
                 expected,
             )
             .map_err(|e| map_report_error(&shaped_path, e))?;
             if let Some(t) = &mut trace {
                 t.rewind()?;
-                let command = simulate_commands(BufReader::new(t), &job.plant, sim)
+                let command = simulate_commands(BufReader::new(t), &job.plant, sim, kept.as_ref())
                     .map_err(|e| map_report_error(input, e))?;
                 stats.error_by_cause = Some(ErrorByCause::from_stages(
                     command,

@@ -34,14 +34,53 @@ pub struct ShaperTooLong {
 }
 
 impl SampleShaper {
-    /// The causal taps of `shaper` (time-centred as the firmware applies it, then delayed
-    /// by its lead) at sample time `ts_s`.
+    /// The causal taps of `shaper` (time-centred as Klipper applies it, then delayed by
+    /// its lead) at sample time `ts_s`.
     pub fn new(shaper: &InputShaper, ts_s: f64) -> Result<SampleShaper, ShaperTooLong> {
-        let centred = shaper.centred_times_s();
-        let lead = (shaper.centroid_s() / ts_s - 1e-9).ceil().max(0.0) as usize;
+        SampleShaper::with_lead(shaper, ts_s, Some(Self::own_lead(shaper, ts_s)))
+    }
+
+    /// The shapers of x and y as the firmware applies them: time-centred (`centred`,
+    /// Klipper) with one lead for both, the larger of theirs (both axes track the same
+    /// delayed reference), or causal with no lead (Marlin's `M593`).
+    pub fn pair(
+        shapers: &[InputShaper; 2],
+        ts_s: f64,
+        centred: bool,
+    ) -> Result<[SampleShaper; 2], ShaperTooLong> {
+        let lead = centred.then(|| {
+            shapers
+                .iter()
+                .map(|s| Self::own_lead(s, ts_s))
+                .max()
+                .unwrap_or(0)
+        });
+        Ok([
+            SampleShaper::with_lead(&shapers[0], ts_s, lead)?,
+            SampleShaper::with_lead(&shapers[1], ts_s, lead)?,
+        ])
+    }
+
+    /// The smallest lead that makes `shaper` causal (samples).
+    fn own_lead(shaper: &InputShaper, ts_s: f64) -> usize {
+        (shaper.centroid_s() / ts_s - 1e-9).ceil().max(0.0) as usize
+    }
+
+    /// The taps centred and delayed by `lead` (at least [`Self::own_lead`]), or the causal
+    /// shaper's (`None`).
+    fn with_lead(
+        shaper: &InputShaper,
+        ts_s: f64,
+        lead: Option<usize>,
+    ) -> Result<SampleShaper, ShaperTooLong> {
+        let times = match lead {
+            Some(_) => shaper.centred_times_s(),
+            None => shaper.times_s.clone(),
+        };
+        let lead = lead.unwrap_or(0);
         let mut taps = [0.0; MAX_SHAPER_TAPS];
         let mut len = 1;
-        for (&a, &t) in shaper.amplitudes.iter().zip(&centred) {
+        for (&a, &t) in shaper.amplitudes.iter().zip(&times) {
             // u(k − δ), δ = n + f: (1 − f)·u(k − n) + f·u(k − n − 1).
             let delay = (t / ts_s + lead as f64).max(0.0);
             let n = delay.floor();
@@ -68,6 +107,27 @@ impl SampleShaper {
     /// The taps w_0, …, w_{L−1}.
     pub fn taps(&self) -> &[f64] {
         &self.taps[..self.len]
+    }
+}
+
+/// The shaper alone, streaming: what the firmware makes of each command sample (delayed
+/// by the lead), for a virtual printer in the loop.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ShaperStream {
+    state: ShaperState,
+}
+
+impl ShaperStream {
+    /// At rest at the command `u0_mm`.
+    pub fn at_rest(shaper: SampleShaper, u0_mm: f64) -> ShaperStream {
+        ShaperStream {
+            state: ShaperState::filled(shaper, u0_mm),
+        }
+    }
+
+    /// The shaped command s′(k) for the command sample u(k).
+    pub fn push(&mut self, u_mm: f64) -> f64 {
+        self.state.push(u_mm)
     }
 }
 

@@ -1,5 +1,6 @@
 //! Per-axis feedforward controllers: the input shapers printers use today, standard
-//! limited-preview filtered B-splines (LPFBS), and the hybrid FBF of the paper.
+//! limited-preview filtered B-splines (LPFBS), and the hybrid FBF of the paper — designed
+//! through the firmware's own shaper when it stays on (`chain`).
 
 pub mod chain;
 pub mod fbs;

@@ -24,6 +24,7 @@ use super::fbs::{FbfBasis, Hold, StandardFbf};
 use super::hybrid::{HybridFbf, Measured};
 use super::shaper::InputShaper;
 use super::track::{Controller, TrackError};
+use crate::control::chain::{SampleShaper, ShaperStream};
 use crate::io::recording::{Channels, RecordingError, RecordingReader, Resampler, Row};
 use crate::model::{SimOptions, VirtualAxis, VirtualPrinter};
 use crate::profile::Profile;
@@ -406,6 +407,9 @@ pub struct StreamShaper {
     range_limits: RangeLimits,
     /// Where the command must stand still (holds), in chunk samples.
     holds: HoldRanges,
+    /// With the firmware's shaper kept on: its lead (samples, [`crate::control::chain`]),
+    /// by which the controllers' reference is delayed.
+    lead: usize,
 }
 
 /// Compensation given up at the edges of the travel range, per axis `[x, y]`.
@@ -481,6 +485,9 @@ struct AxisLoop {
     measured: Vec<f64>,
     /// How the axis stands in a hold running on past the last batch.
     hold: HoldState,
+    /// The firmware's shaper kept on, and its state ahead of `plant` (started with it).
+    firmware: Option<SampleShaper>,
+    firmware_state: Option<ShaperStream>,
 }
 
 impl AxisLoop {
@@ -504,22 +511,47 @@ impl AxisLoop {
         &self.cmd
     }
 
+    /// What the printer's axis receives for the command sample `u`: `u` itself, or what
+    /// the kept firmware shaper makes of it (started at rest at `u` when `start`).
+    fn firmware_input(&mut self, u: f64, start: bool) -> f64 {
+        match self.firmware {
+            None => u,
+            Some(s) => {
+                if start || self.firmware_state.is_none() {
+                    self.firmware_state = Some(ShaperStream::at_rest(s, u));
+                }
+                self.firmware_state.as_mut().expect("started").push(u)
+            }
+        }
+    }
+
     /// One whole batch on this axis' own printer (or the model's own predictions).
     fn batch(&mut self, window_ref: &[f64], holds: &[(i64, i64)], out: &mut Vec<f64>) {
         self.command(window_ref, holds);
         self.measured.clear();
-        match &mut self.plant {
-            Some(plant) => {
-                let mut rest = &self.cmd[..];
-                if !self.plant_started {
-                    self.plant_started = true;
-                    // CONTRACTS §1: the axis starts at rest in equilibrium.
-                    let u0 = rest[0];
-                    self.measured.push(plant.start(u0).unwrap_or(u0));
-                    rest = &rest[1..];
-                }
-                plant.run_batch_into(rest, &mut self.measured);
+        if self.plant.is_some() {
+            let mut rest = 0;
+            if !self.plant_started {
+                self.plant_started = true;
+                // CONTRACTS §1: the axis starts at rest in equilibrium.
+                let u0 = self.firmware_input(self.cmd[0], true);
+                let plant = self.plant.as_mut().expect("checked");
+                self.measured.push(plant.start(u0).unwrap_or(u0));
+                rest = 1;
             }
+            if self.firmware.is_some() {
+                let shaped: Vec<f64> = (rest..self.cmd.len())
+                    .map(|k| self.firmware_input(self.cmd[k], false))
+                    .collect();
+                let plant = self.plant.as_mut().expect("checked");
+                plant.run_batch_into(&shaped, &mut self.measured);
+            } else {
+                let plant = self.plant.as_mut().expect("checked");
+                plant.run_batch_into(&self.cmd[rest..], &mut self.measured);
+            }
+        }
+        match &mut self.plant {
+            Some(_) => {}
             None => self.measured = self.ctl.predict_pending(),
         }
         self.ctl.observe(&self.measured);
@@ -594,6 +626,31 @@ impl StreamShaper {
         )
     }
 
+    /// [`StreamShaper::new`] for a firmware that keeps its own input shaper on
+    /// (`firmware`, x and y; time-centred as Klipper applies it, or causal as Marlin's
+    /// `M593`): the FBF controllers design through it
+    /// ([`crate::control::chain`]) and the printer in the loop runs it.
+    pub fn through_firmware_shaper(
+        controllers: [Controller; 2],
+        model: &Profile,
+        plant: &Profile,
+        sim: SimOptions,
+        settle_mm: f64,
+        firmware: &[InputShaper; 2],
+        centred: bool,
+    ) -> Result<StreamShaper, TrackError> {
+        let shapers = SampleShaper::pair(firmware, model.sample_time_s, centred)?;
+        Self::build_through(
+            controllers,
+            model,
+            plant,
+            sim,
+            settle_mm,
+            AxisMode::for_this_thread(),
+            Some(shapers),
+        )
+    }
+
     /// [`StreamShaper::new`] with the hybrid loop's axes run as `mode` says (a printer
     /// with coupled axes always runs in lockstep).
     fn build(
@@ -604,7 +661,31 @@ impl StreamShaper {
         settle_mm: f64,
         mode: AxisMode,
     ) -> Result<StreamShaper, TrackError> {
+        Self::build_through(controllers, model, plant, sim, settle_mm, mode, None)
+    }
+
+    fn build_through(
+        controllers: [Controller; 2],
+        model: &Profile,
+        plant: &Profile,
+        sim: SimOptions,
+        settle_mm: f64,
+        mode: AxisMode,
+        firmware: Option<[SampleShaper; 2]>,
+    ) -> Result<StreamShaper, TrackError> {
         let ts_s = model.sample_time_s;
+        let basis = |a: usize, cfg: crate::control::fbs::FbfConfig| {
+            let m = [&model.axes.x.model, &model.axes.y.model][a];
+            Arc::new(match firmware {
+                Some(f) => FbfBasis::with_firmware_shaper(m, f[a], ts_s, cfg),
+                None => FbfBasis::new(m, ts_s, cfg),
+            })
+        };
+        let fbf = matches!(controllers[0], Controller::Fbs(_) | Controller::Hybrid(..));
+        let lead = match firmware {
+            Some(f) if fbf => f[0].lead_samples(),
+            _ => 0,
+        };
         let axes = [&model.axes.x.model, &model.axes.y.model];
         // Both axes run the same kind of controller, the same windows and batches (their
         // knot spacings may differ).
@@ -631,9 +712,7 @@ impl StreamShaper {
                 true,
             ),
             Controller::Fbs(cfg) => Kind::Fbs {
-                ctl: std::array::from_fn(|a| {
-                    StandardFbf::new(Arc::new(FbfBasis::new(axes[a], ts_s, cfg_of(a))))
-                }),
+                ctl: std::array::from_fn(|a| StandardFbf::new(basis(a, cfg_of(a)))),
                 window: cfg.window,
                 batch: cfg.batch,
                 hold: Default::default(),
@@ -658,10 +737,7 @@ impl StreamShaper {
                     pipeline: None,
                     ready: Vec::new(),
                     axes: Some(Box::new(std::array::from_fn(|a| AxisLoop {
-                        ctl: HybridFbf::new(
-                            Arc::new(FbfBasis::new(axes[a], ts_s, cfg_of(a))),
-                            hcfg,
-                        ),
+                        ctl: HybridFbf::new(basis(a, cfg_of(a)), hcfg),
                         plant: plants.next().flatten(),
                         plant_started: false,
                         range: (lim[a].position_min_mm, lim[a].position_max_mm),
@@ -670,6 +746,8 @@ impl StreamShaper {
                         cmd: Vec::with_capacity(cfg.batch),
                         measured: Vec::with_capacity(cfg.batch),
                         hold: HoldState::default(),
+                        firmware: firmware.map(|f| f[a]),
+                        firmware_state: None,
                     }))),
                     coupled,
                     coupled_started: false,
@@ -692,6 +770,7 @@ impl StreamShaper {
             range: std::array::from_fn(|a| (lim[a].position_min_mm, lim[a].position_max_mm)),
             range_limits: RangeLimits::default(),
             holds: HoldRanges::default(),
+            lead,
         })
     }
 
@@ -711,6 +790,7 @@ impl StreamShaper {
             range: [(f64::NEG_INFINITY, f64::INFINITY); 2],
             range_limits: RangeLimits::default(),
             holds: HoldRanges::default(),
+            lead: 0,
         }
     }
 
@@ -953,9 +1033,16 @@ impl StreamShaper {
                 *coupled_started = false;
             }
         }
+        let before = out.len();
+        if self.chunk_samples == 0 {
+            // Through a kept firmware shaper the controllers track the reference delayed
+            // by its lead: the chunk starts with that many samples at rest.
+            for _ in 0..self.lead {
+                self.push_inner(r, out);
+            }
+        }
         self.chunk_samples += 1;
         self.last_seen = Some(r);
-        let before = out.len();
         self.push_inner(r, out);
         if out.len() > before {
             self.last_cmd = out.last().copied();
@@ -1096,7 +1183,9 @@ impl StreamShaper {
         if out.len() > before {
             self.last_cmd = out.last().copied();
         }
-        let mut owed = self.unproduced();
+        // The commands of the lead's samples at the chunk's end belong after it: they go
+        // to the tail.
+        let mut owed = self.unproduced().saturating_sub(self.lead);
         let max_tail = (MAX_TAIL_S / self.ts_s).ceil() as usize;
         let need_run = self.latency_samples().max(1);
         let mut extra: Vec<[f64; 2]> = Vec::new();
@@ -1147,15 +1236,20 @@ impl StreamShaper {
                 ..
             } = &mut self.kind
             {
+                let axes = axes.as_deref_mut().expect("landed");
                 match coupled {
                     Some(plant) if *coupled_started => {
-                        plant.step(last);
+                        let [lx, ly] = axes;
+                        plant.step([
+                            lx.firmware_input(last[0], false),
+                            ly.firmware_input(last[1], false),
+                        ]);
                     }
                     _ => {
-                        let axes = axes.as_deref_mut().expect("landed");
                         for (l, &u) in axes.iter_mut().zip(&last) {
-                            if let (Some(plant), true) = (&mut l.plant, l.plant_started) {
-                                plant.step(u);
+                            if l.plant.is_some() && l.plant_started {
+                                let s = l.firmware_input(u, false);
+                                l.plant.as_mut().expect("checked").step(s);
                             }
                         }
                     }
@@ -1262,7 +1356,9 @@ impl StreamShaper {
             let mut measured: [Vec<f64>; 2] =
                 [Vec::with_capacity(batch), Vec::with_capacity(batch)];
             for (&ux, &uy) in cmd[0].iter().zip(&cmd[1]) {
-                let u = [ux, uy];
+                let start = !*coupled_started;
+                let [lx, ly] = &mut **axes;
+                let u = [lx.firmware_input(ux, start), ly.firmware_input(uy, start)];
                 let y = if *coupled_started {
                     plant.step(u)
                 } else {

@@ -112,6 +112,9 @@ pub enum TrackError {
     /// The shaper could not be designed.
     #[error(transparent)]
     Shaper(#[from] ShaperError),
+    /// The firmware's kept shaper is too long to design through.
+    #[error(transparent)]
+    FirmwareShaper(#[from] crate::control::chain::ShaperTooLong),
 }
 
 /// RMS and largest |reference − output| (µm).

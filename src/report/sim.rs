@@ -267,6 +267,9 @@ pub enum ReportError {
     /// The firmware's input shaper could not be designed.
     #[error(transparent)]
     Shaper(#[from] crate::control::shaper::ShaperError),
+    /// The firmware's kept shaper is too long to run at sample resolution.
+    #[error(transparent)]
+    FirmwareShaper(#[from] crate::control::chain::ShaperTooLong),
 }
 
 const WORST_PLACES: usize = 10;
@@ -1024,6 +1027,7 @@ pub fn as_written_profile(profile: &Profile) -> Profile {
 /// The shaped file executed exactly as written ([`as_written_profile`], the file's limit
 /// commands ignored, Klipper's law with its look-ahead never running dry), compared with
 /// the original's intended path.
+#[allow(clippy::too_many_arguments)]
 pub fn simulate_as_written<R1, R2, M>(
     original: R1,
     shaped: R2,
@@ -1031,6 +1035,7 @@ pub fn simulate_as_written<R1, R2, M>(
     profile: &Profile,
     plant: &Profile,
     sim: SimOptions,
+    firmware_shapers: Option<&[InputShaper; 2]>,
     expected_samples: u64,
 ) -> Result<RunReport, ReportError>
 where
@@ -1049,7 +1054,7 @@ where
         false,
         plant,
         sim,
-        None,
+        firmware_shapers,
         expected_samples,
     )?
     .1)
@@ -1650,27 +1655,56 @@ pub struct CommandAccuracy {
 }
 
 /// Runs the command trace the shaping wrote ([`crate::shape::CommandRecord`]) through
-/// the virtual printer built from `plant`.
+/// the virtual printer built from `plant` — behind the firmware's own shaper when it is
+/// kept on (`firmware_shapers`, time-centred: run causally, delayed by its lead, and
+/// compared with the reference that much earlier).
 pub fn simulate_commands<R: Read>(
     mut trace: R,
     plant: &Profile,
     sim: SimOptions,
+    firmware_shapers: Option<&[InputShaper; 2]>,
 ) -> Result<CommandAccuracy, ReportError> {
+    use crate::control::chain::{SampleShaper, ShaperStream};
     use crate::shape::CommandRecord;
     let ts = plant.sample_time_s;
     let mut printer = VirtualPrinter::from_profile(plant, sim)?;
+    let chain = firmware_shapers
+        .map(|f| SampleShaper::pair(f, ts, true))
+        .transpose()?;
+    let lead = chain.map_or(0, |c| c[0].lead_samples());
+    let mut streams: Option<[ShaperStream; 2]> = None;
+    // The records the shaped command's output still lags (the lead).
+    let mut lagging: VecDeque<CommandRecord> = VecDeque::new();
     // Classes: 0 near a hold, 1 elsewhere.
     let mut contour = ContourTracker::classes(ts, 2);
     let near_n = (NEAR_HOLD_S / ts).round() as u64;
     let mut since_hold = u64::MAX;
     let (mut sq, mut n) = ([0.0; 2], 0u64);
     let mut k = 0u64;
-    while let Some(r) = CommandRecord::read(&mut trace)? {
-        let y = if k == 0 {
-            printer.start(r.command).unwrap_or(r.command)
-        } else {
-            printer.step(r.command)
+    while let Some(now) = CommandRecord::read(&mut trace)? {
+        let u = match (chain, &mut streams) {
+            (None, _) => now.command,
+            (Some(c), st) => {
+                let st = st.get_or_insert_with(|| {
+                    [
+                        ShaperStream::at_rest(c[0], now.command[0]),
+                        ShaperStream::at_rest(c[1], now.command[1]),
+                    ]
+                });
+                [st[0].push(now.command[0]), st[1].push(now.command[1])]
+            }
         };
+        let y = if k == 0 {
+            printer.start(u).unwrap_or(u)
+        } else {
+            printer.step(u)
+        };
+        lagging.push_back(now);
+        if lagging.len() <= lead {
+            k += 1;
+            continue;
+        }
+        let r = lagging.pop_front().expect("lead + 1 records");
         since_hold = if r.hold {
             0
         } else {
@@ -1678,7 +1712,7 @@ pub fn simulate_commands<R: Read>(
         };
         contour.push_path(r.reference);
         if r.printing {
-            contour.push_nozzle_in(k as f64, y, u8::from(since_hold > near_n));
+            contour.push_nozzle_in((k - lead as u64) as f64, y, u8::from(since_hold > near_n));
         }
         for a in 0..2 {
             sq[a] += (y[a] - r.reference[a]).powi(2);
