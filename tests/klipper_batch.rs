@@ -355,4 +355,30 @@ fn the_firmwares_own_shaper_is_off_for_the_shaped_motion_and_back_after() {
         .iter()
         .rposition(|l| l.starts_with("G1 X") || l.starts_with("G1 Y"));
     assert!(off < first.unwrap() && on > last.unwrap());
+    // Kept on (`--firmware-shaper keep`, the command designed through the shaper): the
+    // file says nothing about the shaper, and Klipper runs it with its [input_shaper] on,
+    // in the time our emulation of its batch host gives.
+    let kept = dir.path().join("kept.gcode");
+    Command::cargo_bin("hfbf-gcode")
+        .unwrap()
+        .arg(&file)
+        .arg("-o")
+        .arg(&kept)
+        .arg("--profile")
+        .arg(&profile)
+        .args(["--firmware-shaper", "keep", "-q"])
+        .assert()
+        .success();
+    let text = std::fs::read_to_string(&kept).unwrap();
+    assert!(!text.contains("SET_INPUT_SHAPER"));
+    let prepared = common::prepare_for_batch(&text);
+    let kept_dir = dir.path().join("kept");
+    std::fs::create_dir(&kept_dir).unwrap();
+    let (klipper_s, responses) = run_klipper_responses(&k, &kept_dir, &printer_cfg(&p), &prepared)
+        .unwrap_or_else(|e| panic!("kept: {e}"));
+    // (No SET_INPUT_SHAPER answered: the settings stay as configured throughout.)
+    assert!(!responses
+        .lines()
+        .any(|l| l.contains("shaper_type_") && l.contains("shaper_freq_")));
+    assert_klipper_time("kept shaper", klipper_s, emulated_s(&p, &prepared));
 }
