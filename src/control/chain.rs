@@ -142,33 +142,47 @@ pub struct ModelFilter {
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct ShaperState {
     shaper: SampleShaper,
-    /// u(k − j) at `(head + L − j) % L`.
-    history: [f64; MAX_SHAPER_TAPS],
+    /// The taps oldest first: `reversed[i] = w_{L−1−i}`.
+    reversed: [f64; MAX_SHAPER_TAPS],
+    /// Every command written twice, at `head` and `head + L`, so the last L are always
+    /// contiguous, oldest first, at `head + 1 .. head + 1 + L`.
+    history: [f64; 2 * MAX_SHAPER_TAPS],
     head: usize,
 }
 
 impl ShaperState {
     fn filled(shaper: SampleShaper, u_mm: f64) -> ShaperState {
+        let l = shaper.len;
+        let mut reversed = [0.0; MAX_SHAPER_TAPS];
+        for (i, r) in reversed[..l].iter_mut().enumerate() {
+            *r = shaper.taps[l - 1 - i];
+        }
         ShaperState {
             shaper,
-            history: [u_mm; MAX_SHAPER_TAPS],
-            head: 0,
+            reversed,
+            history: [u_mm; 2 * MAX_SHAPER_TAPS],
+            head: l - 1,
         }
     }
 
+    #[inline]
     fn push(&mut self, u_mm: f64) -> f64 {
         let l = self.shaper.len;
         self.head = (self.head + 1) % l;
         self.history[self.head] = u_mm;
-        (0..l)
-            .map(|j| self.shaper.taps[j] * self.history[(self.head + l - j) % l])
+        self.history[self.head + l] = u_mm;
+        let window = &self.history[self.head + 1..self.head + 1 + l];
+        self.reversed[..l]
+            .iter()
+            .zip(window)
+            .map(|(w, u)| w * u)
             .sum()
     }
 
-    /// u(k − j) for the last command k pushed.
+    /// u(k − j) for the last command k pushed (j < L).
     fn past(&self, j: usize) -> f64 {
         let l = self.shaper.len;
-        self.history[(self.head + l - j % l) % l]
+        self.history[self.head + l - j]
     }
 }
 

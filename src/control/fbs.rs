@@ -656,7 +656,14 @@ impl Horizon {
     }
 }
 
-/// min ‖target − A x‖² + ‖rhs − rows·x‖² (both blocks stacked, one QR).
+/// Ridge added to a rank-deficient stacked solve ([`solve_stacked`]), relative to the
+/// mean squared column norm: a current function whose filtered response barely enters
+/// the window (through a kept firmware shaper the last ones act after it) stays at rest,
+/// where an SVD of every held window would have cost most of the run.
+pub const STACKED_RIDGE: f64 = 1e-10;
+
+/// min ‖target − A x‖² + ‖rhs − rows·x‖² (both blocks stacked, one QR; a ridge of
+/// [`STACKED_RIDGE`] when they are rank-deficient).
 pub(crate) fn solve_stacked(
     a: &DMatrix<f64>,
     target: &[f64],
@@ -671,7 +678,19 @@ pub(crate) fn solve_stacked(
     let mut b = DVector::zeros(n + k);
     b.as_mut_slice()[..n].copy_from_slice(target);
     b.as_mut_slice()[n..].copy_from_slice(rhs.as_slice());
-    LeastSquares::new(&stacked).solve(&b)
+    if let Some(ls) = LeastSquares::try_qr(&stacked) {
+        return ls.solve(&b);
+    }
+    let mean_sq = stacked.iter().map(|v| v * v).sum::<f64>() / m as f64;
+    let lambda = (STACKED_RIDGE * mean_sq).sqrt();
+    let mut ridged = DMatrix::zeros(n + k + m, m);
+    ridged.view_mut((0, 0), (n + k, m)).copy_from(&stacked);
+    for c in 0..m {
+        ridged[(n + k + c, c)] = lambda;
+    }
+    let mut rb = DVector::zeros(n + k + m);
+    rb.as_mut_slice()[..n + k].copy_from_slice(b.as_slice());
+    LeastSquares::new(&ridged).solve(&rb)
 }
 
 /// y += a·x.
@@ -866,6 +885,26 @@ mod tests {
                 h.apply_batch(&mut out);
             }
         }
+    }
+
+    #[test]
+    fn a_stacked_solve_with_a_column_that_adds_nothing_leaves_it_at_rest() {
+        // Column 2 is zero (a function acting only after the window): the ridge keeps it
+        // at 0 and solves the others as if it were not there.
+        let a = DMatrix::from_fn(40, 3, |i, j| match j {
+            0 => (i as f64 * 0.3).sin(),
+            1 => (i as f64 * 0.11).cos(),
+            _ => 0.0,
+        });
+        let target: Vec<f64> = (0..40)
+            .map(|i| 0.5 * (i as f64 * 0.3).sin() - 2.0 * (i as f64 * 0.11).cos())
+            .collect();
+        let rows = DMatrix::zeros(0, 3);
+        let x = solve_stacked(&a, &target, &rows, &DVector::zeros(0));
+        assert!(LeastSquares::try_qr(&a).is_none());
+        approx::assert_abs_diff_eq!(x[0], 0.5, epsilon = 1e-6);
+        approx::assert_abs_diff_eq!(x[1], -2.0, epsilon = 1e-6);
+        approx::assert_abs_diff_eq!(x[2], 0.0, epsilon = 1e-15);
     }
 
     #[test]

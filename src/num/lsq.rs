@@ -27,14 +27,23 @@ pub enum LeastSquares {
 impl LeastSquares {
     /// Factors `m` (rows ≥ columns).
     pub fn new(m: &DMatrix<f64>) -> LeastSquares {
+        LeastSquares::factor_qr(m)
+            .unwrap_or_else(|()| LeastSquares::Svd(Box::new(m.clone().svd(true, true))))
+    }
+
+    /// The QR factorisation of `m` when it has full column rank, else `None` (no SVD).
+    pub fn try_qr(m: &DMatrix<f64>) -> Option<LeastSquares> {
+        LeastSquares::factor_qr(m).ok()
+    }
+
+    fn factor_qr(m: &DMatrix<f64>) -> Result<LeastSquares, ()> {
         let qr = m.clone().qr();
         let r = qr.r();
         let max = (0..r.ncols()).map(|j| r[(j, j)].abs()).fold(0.0, f64::max);
-        let full_rank = (0..r.ncols()).all(|j| r[(j, j)].abs() > RANK_TOLERANCE * max);
-        if full_rank {
-            LeastSquares::Qr { q: qr.q(), r }
+        if (0..r.ncols()).all(|j| r[(j, j)].abs() > RANK_TOLERANCE * max) {
+            Ok(LeastSquares::Qr { q: qr.q(), r })
         } else {
-            LeastSquares::Svd(Box::new(m.clone().svd(true, true)))
+            Err(())
         }
     }
 
