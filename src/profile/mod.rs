@@ -378,7 +378,9 @@ pub struct ShapedLimits {
 
 impl FirmwareSettings {
     /// The limits to set for shaped motion: the profile's `firmware` values, or by default
-    /// 1.5× the fastest x/y velocity limit, [`SHAPED_ACCELERATION_FACTOR`]× the largest x/y
+    /// as velocity the larger of 1.5× the fastest x/y velocity limit and that limit plus
+    /// twice what inverting the slower mode adds to it (2ζa/ω + j/ω²: 91 mm/s on the
+    /// paper printer's S-curves, where 1.5× clamped 16 segments of benchy-layers), [`SHAPED_ACCELERATION_FACTOR`]× the largest x/y
     /// acceleration limit, and as corner velocity the larger of 2× the planner's
     /// square-corner velocity (5 mm/s when it has none) and the velocity step between two
     /// segments of the shaped command: the largest x/y acceleration over a quarter period
@@ -402,8 +404,21 @@ impl FirmwareSettings {
         } else {
             0.0
         };
+        // What inverting an axis' mode adds to the reference's velocity, at most: the
+        // command u ≈ r + (2ζ/ω) ṙ + ṙ̇/ω² moves at up to v + 2ζa/ω + j/ω².
+        let lead = [&axes.x, &axes.y]
+            .iter()
+            .map(|ax| {
+                let w = 2.0 * std::f64::consts::PI * ax.model.natural_frequency_hz();
+                let l = &ax.limits;
+                2.0 * ax.model.damping_ratio() * l.acceleration_mm_s2 / w + l.jerk_mm_s3 / (w * w)
+            })
+            .filter(|x| x.is_finite())
+            .fold(0.0, f64::max);
         ShapedLimits {
-            velocity_mm_s: self.max_velocity_mm_s.unwrap_or(1.5 * v),
+            velocity_mm_s: self
+                .max_velocity_mm_s
+                .unwrap_or((1.5 * v).max(v + 2.0 * lead)),
             acceleration_mm_s2: self
                 .max_acceleration_mm_s2
                 .unwrap_or(SHAPED_ACCELERATION_FACTOR * a),
