@@ -261,36 +261,6 @@ mod tests {
         }
     }
 
-    /// Back and forth at constant acceleration (Klipper's motion law), 20 000 mm/s² and
-    /// 200 mm/s, moves of 20–60 mm with short rests.
-    fn moves(n: usize, ts: f64) -> Vec<f64> {
-        let (a, v_max) = (20_000.0, 200.0);
-        let mut r = vec![0.0; 100];
-        let mut x = 0.0f64;
-        for i in 0..n {
-            let len = 20.0 + 40.0 * ((i as f64 * 0.77).sin() * 0.5 + 0.5);
-            let dir = if i % 2 == 0 { 1.0 } else { -1.0 };
-            let (mut s, mut v) = (0.0f64, 0.0f64);
-            while s < len {
-                let brake = v * v / (2.0 * a) >= len - s;
-                v = if brake {
-                    (v - a * ts).max(0.0)
-                } else {
-                    (v + a * ts).min(v_max)
-                };
-                if v == 0.0 {
-                    break;
-                }
-                s = (s + v * ts).min(len);
-                r.push(x + dir * s);
-            }
-            x += dir * s;
-            r.extend(std::iter::repeat_n(x, 30));
-        }
-        r.extend(std::iter::repeat_n(x, 300));
-        r
-    }
-
     #[test]
     fn fbf_through_the_kept_firmware_shaper_beats_the_shaper_and_is_not_undone_by_it() {
         use crate::control::fbs::{FbfBasis, StandardFbf};
@@ -307,7 +277,8 @@ mod tests {
         let ts = k1.sample_time_s;
         let [cfg, _] =
             crate::control::settings::printer_configs(&k1, crate::control::settings::FBS_BATCH_S);
-        let r = moves(40, ts);
+        let r = crate::control::hybrid::tests::trapezoid_moves(40);
+        assert_eq!(ts, 1e-3, "the moves are sampled at 1 kHz");
         let rms_um = |y: &[f64]| {
             1e3 * (r.iter().zip(y).map(|(a, b)| (a - b).powi(2)).sum::<f64>() / r.len() as f64)
                 .sqrt()

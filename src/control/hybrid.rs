@@ -1582,7 +1582,7 @@ fn shifted_matrix(h: &[f64], kappa: usize, m: usize) -> DMatrix<f64> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use std::f64::consts::PI;
 
@@ -1737,7 +1737,7 @@ mod tests {
 
     /// Back and forth along one axis at constant acceleration (Klipper's motion law):
     /// `n` moves of 20 to 60 mm at 200 mm/s and 20 000 mm/s², with short rests.
-    fn trapezoid_moves(n: usize) -> Vec<f64> {
+    pub(crate) fn trapezoid_moves(n: usize) -> Vec<f64> {
         let (a, v_max, ts) = (20_000.0, 200.0, 1e-3);
         let mut r = vec![0.0; 100];
         let mut x = 0.0f64;

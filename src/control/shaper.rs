@@ -403,6 +403,33 @@ impl InputShaper {
 
     /// `kind` tuned to an axis model: its undamped natural frequency √(k/m)/(2π) and its
     /// damping ratio c/(2√(km)).
+    /// The firmware's own shapers of x and y as a profile configures them
+    /// (`firmware.input_shaper`; an axis without one is the identity), or `None` when it
+    /// configures none.
+    pub fn configured(
+        profile: &crate::profile::Profile,
+    ) -> Result<Option<[InputShaper; 2]>, ShaperError> {
+        let Some(axes) = profile
+            .firmware
+            .input_shaper
+            .as_ref()
+            .filter(|a| a.iter().any(Option::is_some))
+        else {
+            return Ok(None);
+        };
+        let design = |s: &Option<crate::profile::FirmwareShaper>| match s {
+            None => Ok(InputShaper::identity()),
+            Some(s) => {
+                let kind =
+                    ShaperKind::from_name(&s.kind).ok_or_else(|| ShaperError::UnknownKind {
+                        name: s.kind.clone(),
+                    })?;
+                InputShaper::design(kind, s.frequency_hz, s.damping_ratio)
+            }
+        };
+        Ok(Some([design(&axes[0])?, design(&axes[1])?]))
+    }
+
     pub fn for_axis(kind: ShaperKind, model: &AxisModel) -> Result<InputShaper, ShaperError> {
         InputShaper::design(kind, model.natural_frequency_hz(), model.damping_ratio())
     }

@@ -987,17 +987,7 @@ where
 pub fn profile_firmware_shapers(
     profile: &Profile,
 ) -> Result<Option<[InputShaper; 2]>, ReportError> {
-    let Some(a) = profile
-        .firmware
-        .input_shaper
-        .as_ref()
-        .filter(|a| a.iter().any(Option::is_some))
-    else {
-        return Ok(None);
-    };
-    let design =
-        |s: &Option<crate::profile::FirmwareShaper>| design_peer(&s.as_ref().map(PeerShaper::from));
-    Ok(Some([design(&a[0])?, design(&a[1])?]))
+    Ok(InputShaper::configured(profile)?)
 }
 
 /// The profile a shaped file is run with exactly as written: every segment at its own

@@ -325,35 +325,6 @@ impl ErrorByCause {
     }
 }
 
-/// The firmware's own input shapers of x and y as the profile configures them
-/// (`firmware.input_shaper`; an axis without one is the identity), or `None` when it
-/// configures none.
-fn kept_firmware_shapers(
-    profile: &Profile,
-) -> Result<Option<[crate::control::shaper::InputShaper; 2]>, ShapeError> {
-    use crate::control::shaper::{InputShaper, ShaperError, ShaperKind};
-    let Some(axes) = profile
-        .firmware
-        .input_shaper
-        .as_ref()
-        .filter(|a| a.iter().any(Option::is_some))
-    else {
-        return Ok(None);
-    };
-    let design = |s: &Option<crate::profile::FirmwareShaper>| -> Result<InputShaper, ShapeError> {
-        let Some(s) = s else {
-            return Ok(InputShaper::identity());
-        };
-        let kind = ShaperKind::from_name(&s.kind).ok_or_else(|| {
-            TrackError::Shaper(ShaperError::UnknownKind {
-                name: s.kind.clone(),
-            })
-        })?;
-        Ok(InputShaper::design(kind, s.frequency_hz, s.damping_ratio).map_err(TrackError::from)?)
-    };
-    Ok(Some([design(&axes[0])?, design(&axes[1])?]))
-}
-
 /// Errors of a shaping run.
 #[derive(Debug, thiserror::Error)]
 pub enum ShapeError {
@@ -956,7 +927,8 @@ pub fn shape_reader_traced<'w, R: BufRead, W: Write, M: Write>(
     let mut interp = Interpreter::new(model);
     let start = interp.machine_position();
     let settle = (opts.tolerance_mm * 0.1).max(1e-6);
-    let mut shaper = match (opts.firmware_shaper, kept_firmware_shapers(model)?) {
+    let kept = crate::control::shaper::InputShaper::configured(model).map_err(TrackError::from)?;
+    let mut shaper = match (opts.firmware_shaper, kept) {
         // Left on, the firmware shapes the command again: the controllers design through
         // its shaper (time-centred, as the report simulates it) and the printer in the
         // loop runs it.
